@@ -1,0 +1,39 @@
+# The README's two commands: `make demo` and `make test`. Everything else is a step of those.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell sha256sum pyproject.toml | cut -c1-12)
+DEMO   := demo
+export TF_CPP_MIN_LOG_LEVEL := 2
+export TF_ENABLE_ONEDNN_OPTS := 0
+
+.PHONY: demo test lint system-deps venv clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	rm -f $(VENV)/.installed-*; touch $(STAMP)
+
+venv: $(STAMP)
+
+# open3d's shared library needs libusb-1.0 (Debian package libusb-1.0-0).
+system-deps:
+	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null || \
+	  { echo "could not install libusb-1.0-0: run 'apt-get install libusb-1.0-0' as root"; exit 1; }; \
+	fi
+
+demo: $(STAMP) system-deps
+	$(VENV)/bin/databuild simulate --out $(DEMO) --episodes 16 --seed 7 --faults all
+	$(VENV)/bin/databuild build --raw $(DEMO)/raw --calib $(DEMO)/calib --out $(DEMO)/out
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check flows tasks tests bench
+
+test: $(STAMP) system-deps lint
+	$(PY) -m pytest
+
+clean:
+	rm -rf $(DEMO) .pytest_cache

@@ -1,0 +1,35 @@
+# databuild pipeline configuration. Every key is checked (typos fail with the key named).
+paths:
+  raw: data/raw          # raw root (contract 1); `databuild build --raw` overrides
+  calib: data/calib      # calibration root
+  out: data/out          # output root (contract 2)
+modalities: modalities.yaml   # the union modality spec, relative to this file
+robots_dir: robots
+
+validation:              # hard checks: a failed one rejects the episode (report names value + threshold)
+  max_nonfinite: 0               # NaN/inf values allowed per stream
+  black_frame_max_mean: 4.0      # frame mean intensity (0-255) at or below this is black
+  max_black_run: 3               # longest allowed run of consecutive black frames
+  ft_saturation_max_fraction: 0.005   # FT samples at or beyond the calibrated range
+  max_drop_fraction: 0.2         # 1 - actual/expected samples per stream
+  max_nonmonotonic_fraction: 0.01     # backwards timestamp steps after de-duplication
+  discrepancy_warn_ms: 20.0      # cross-modal discrepancy: warning (contract 1.1)
+  discrepancy_reject_ms: 50.0    # cross-modal discrepancy: rejects (contract 1.1)
+  max_gap_periods: 4.0           # longest gap per stream in nominal periods (contract 1.1)
+  max_latency_ms: 100.0          # device->host latency limit, causality (contract 1.1); flags
+  min_duration_s: 1.0            # shortest usable common timeline
+
+alignment:
+  control_hz: 10                 # 10 (default) or 20
+  max_staleness_periods: 4.0     # an aligned sample older than this many native periods is invalid
+
+export:
+  dataset: databuild_demo
+  version: 0.1.0
+  gzip_level: 4
+  split_fractions: [0.8, 0.1, 0.1]
+
+runner:
+  kind: threads                  # threads | dask
+  max_workers: 2
+  dask_address: null             # null: a LocalCluster with max_workers processes

@@ -1,0 +1,109 @@
+"""Content-addressed per-stage cache: ``cache/<stage>/<key>/`` holds the outputs and ``record.json``.
+
+Key = sha256 over stage name, the stage's ``STAGE_VERSION``, the config slice it reads and
+its input fingerprints (raw file hash, calibration slice, upstream keys). A record is
+written last, after every output is in place, and a directory appears under its key only
+by an atomic rename, so a hit always has complete outputs. Records are JSON, never pickles.
+Deleting ``cache/`` costs only time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from tasks.atomic import canonical_json, write_json_atomic
+
+RECORD = "record.json"
+
+
+def stage_key(stage: str, version: int, config: dict[str, Any], inputs: dict[str, Any]) -> str:
+    """The content address of one stage run."""
+    payload = {"stage": stage, "version": version, "config": config, "inputs": inputs}
+    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+
+
+def file_sha256(path: Path, memo_dir: Path | None = None) -> str:
+    """sha256 of a file's bytes, memoised on (path, size, mtime, inode) so nightly rebuilds skip re-hashing."""
+    st = path.stat()
+    stamp = {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "ino": st.st_ino}
+    memo = None
+    if memo_dir is not None:
+        memo = memo_dir / (hashlib.sha256(stamp["path"].encode()).hexdigest() + ".json")
+        try:
+            cached = json.loads(memo.read_text())
+            if {k: cached.get(k) for k in stamp} == stamp:
+                return str(cached["sha256"])
+        except (OSError, ValueError, KeyError):
+            pass
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    digest = h.hexdigest()
+    if memo is not None:
+        write_json_atomic(memo, {**stamp, "sha256": digest}, indent=None)
+    return digest
+
+
+class StageCache:
+    """The cache under ``<out_root>/cache``."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def dir(self, stage: str, key: str) -> Path:
+        """Directory of one stage run's outputs."""
+        return self.root / stage / key[:2] / key
+
+    def lookup(self, stage: str, key: str) -> dict[str, Any] | None:
+        """The record of a complete earlier run, or None (a record whose outputs vanished is a miss)."""
+        path = self.dir(stage, key) / RECORD
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        if not all((path.parent / name).exists() for name in record.get("outputs", {}).values()):
+            return None
+        return record
+
+    @contextmanager
+    def build(self, stage: str, key: str) -> Iterator[Path]:
+        """Yield a private build directory; on success it is renamed to the key's directory."""
+        final = self.dir(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / f".build-{key[:12]}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        try:
+            yield tmp
+            if not (tmp / RECORD).exists():
+                raise RuntimeError(f"stage {stage} wrote no {RECORD}")
+            if final.exists():
+                shutil.rmtree(final)  # a stale or concurrent copy of the same content
+            os.replace(tmp, final)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+
+    @staticmethod
+    def write_record(build_dir: Path, record: dict[str, Any]) -> None:
+        """Write the record last: its presence marks the outputs complete."""
+        write_json_atomic(build_dir / RECORD, record)
+
+
+def publish_link(src: Path, dest: Path) -> None:
+    """Make ``dest`` a hard link (or copy, across filesystems) of ``src``, replaced atomically."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copy2(src, tmp)
+    os.replace(tmp, dest)

@@ -1,0 +1,148 @@
+"""Dataset-level stages: splits, the HDF5 export, report and publishing, at the edge.
+
+An export version is assembled in a staging directory beside its final place and renamed
+into place at the end, so a reader sees the previous version or the new one, never half.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from flows.cache import publish_link, stage_key
+from flows.context import BuildContext
+from tasks import export_hdf5 as export_mod
+from tasks import splits as splits_mod
+from tasks.atomic import write_bytes_atomic, write_json_atomic
+from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
+from tasks.vocab import Stage, Status
+
+PLACEHOLDER_NOTE = (
+    "splits are a PLACEHOLDER (stable hash of the episode id, not stratified); "
+    "stratified splits come with the splits issue"
+)
+
+
+def assign_splits(records: list[dict[str, Any]], ctx: BuildContext) -> dict[str, str]:
+    """episode_id -> split for every exportable (``ok``) episode."""
+    frac = ctx.cfg.export.split_fractions
+    return {r["episode_id"]: splits_mod.hash_split(r["episode_id"], frac).value
+            for r in records if r["status"] == Status.OK.value}
+
+
+def _export_episodes(
+    records: list[dict[str, Any]], splits: dict[str, str], ctx: BuildContext, staging: Path
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    ok = [r for r in records if r["episode_id"] in splits]
+    shapes = export_mod.dataset_shapes([Path(r["paths"]["processed"]) for r in ok], ctx.spec)
+    counts = {"computed": 0, "cached": 0}
+    for r in ok:
+        eid, split = r["episode_id"], splits[r["episode_id"]]
+        extra = {"split": split, "calibration_id": r["calibration"]["calibration_id"],
+                 "calibration_revision": r["calibration"]["revision"], "urdf_sha256": r["robot"]["urdf_sha256"],
+                 "ee_frame": r["robot"]["ee_frame"]}
+        key = stage_key(
+            Stage.EXPORT_HDF5.value, export_mod.STAGE_VERSION, ctx.cfg.slice("export.gzip_level"),
+            {"process": r["stages"]["process"]["key"], "spec": ctx.spec_sha256,
+             "shapes": {k: list(v) for k, v in shapes.items()}, "extra": extra},
+        )
+        hit = ctx.cache.lookup(Stage.EXPORT_HDF5.value, key)
+        if hit is None:
+            with ctx.cache.build(Stage.EXPORT_HDF5.value, key) as d:
+                export_mod.write_export_episode(
+                    d / f"{eid}.h5", Path(r["paths"]["processed"]), ctx.spec, shapes,
+                    extra_metadata=extra, gzip_level=ctx.cfg.export.gzip_level,
+                )
+                ctx.cache.write_record(d, {"stage": Stage.EXPORT_HDF5.value, "key": key,
+                                           "outputs": {"episode": f"{eid}.h5"}, "info": {}})
+            counts["computed"] += 1
+        else:
+            counts["cached"] += 1
+        publish_link(ctx.cache.dir(Stage.EXPORT_HDF5.value, key) / f"{eid}.h5", staging / "hdf5" / split / f"{eid}.h5")
+    return {**counts, "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def _copy_assets(records: list[dict[str, Any]], ctx: BuildContext, staging: Path) -> None:
+    """Ship the calibrations and URDFs the export used, so it stands on its own."""
+    for r in records:
+        if "calibration_path" in r:
+            src = Path(r["calibration_path"])
+            dest = staging / "calibration" / src.parent.name / src.name
+            if not dest.exists():
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, dest)
+        if "robot" in r:
+            urdf = r["robot"]["urdf"]
+            for base in (ctx.calib_root, ctx.conf_root):
+                if (base / urdf).is_file():
+                    dest = staging / "robots" / Path(urdf).name
+                    if not dest.exists():
+                        dest.parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copy2(base / urdf, dest)
+                    break
+
+
+def publish(staging: Path, final: Path) -> None:
+    """Swap the staged version into place and point ``LATEST`` at it."""
+    trash = None
+    if final.exists():
+        trash = final.with_name(f".trash-{final.name}-{uuid.uuid4().hex[:8]}")
+        os.replace(final, trash)
+    os.replace(staging, final)
+    write_bytes_atomic(final.parent / "LATEST", (final.name + "\n").encode())
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def prune_processed(records: list[dict[str, Any]], ctx: BuildContext) -> None:
+    """processed/ mirrors this build: drop files of episodes that are now rejected or gone."""
+    keep = {Path(r["paths"]["processed"]).name for r in records if r.get("paths", {}).get("processed")}
+    pdir = ctx.out_root / "processed"
+    if pdir.is_dir():
+        for p in pdir.glob("*.h5"):
+            if p.name not in keep:
+                p.unlink()
+
+
+def assemble_dataset(
+    records: list[dict[str, Any]], ctx: BuildContext, *, dataset: str, version: str, started: float
+) -> dict[str, Any]:
+    """Splits, export, report; publish the version atomically. Returns the report."""
+    t0 = time.perf_counter()
+    splits = assign_splits(records, ctx)
+    t_splits = round(time.perf_counter() - t0, 4)
+    root = ctx.out_root / "export" / dataset
+    root.mkdir(parents=True, exist_ok=True)
+    staging = root / f".staging-{version}-{uuid.uuid4().hex[:8]}"
+    staging.mkdir()
+    try:
+        exp = _export_episodes(records, splits, ctx, staging)
+        counts: dict[str, int] = {}
+        for s in splits.values():
+            counts[s] = counts.get(s, 0) + 1
+        write_json_atomic(staging / "splits.json", {"method": splits_mod.METHOD, "note": PLACEHOLDER_NOTE,
+                                                    "episodes": splits, "counts": counts})
+        write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records).encode())
+        write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
+        _copy_assets(records, ctx, staging)
+        stages = stage_totals(records, {
+            Stage.SPLITS.value: {"computed": 1, "cached": 0, "seconds": t_splits},
+            Stage.EXPORT_HDF5.value: exp,
+        })
+        t_rep = time.perf_counter()
+        report = build_report(dataset, version, records, splits, stages, [PLACEHOLDER_NOTE],
+                              wall_seconds=time.perf_counter() - started)
+        report["stages"][Stage.REPORT.value] = {"computed": 1, "cached": 0,
+                                                "seconds": round(time.perf_counter() - t_rep, 4)}
+        write_json_atomic(staging / "report.json", report)
+        publish(staging, root / version)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    prune_processed(records, ctx)
+    return report

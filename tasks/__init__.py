@@ -1,0 +1,1 @@
+"""What the pipeline does: pure, Prefect-free stage functions and the vocabulary they share."""

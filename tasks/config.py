@@ -1,0 +1,142 @@
+"""Typed pipeline configuration (``conf/pipeline.yaml``). A bad config fails before any work."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message names the file, key and fix."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PathsConfig(_Strict):
+    """Default locations; the CLI's --raw/--calib/--out override them."""
+
+    raw: str = Field("data/raw", description="raw root (contract section 1)")
+    calib: str = Field("data/calib", description="calibration root")
+    out: str = Field("data/out", description="output root (contract section 2)")
+
+
+class ValidationConfig(_Strict):
+    """Hard-check thresholds. A failed reject-check makes the episode ``rejected``."""
+
+    max_nonfinite: int = Field(0, ge=0, description="NaN/inf values allowed per stream")
+    black_frame_max_mean: float = Field(
+        4.0, ge=0, description="a frame whose mean intensity (0-255) is at or below this is black"
+    )
+    max_black_run: int = Field(3, ge=0, description="longest allowed run of consecutive black frames")
+    ft_saturation_max_fraction: float = Field(
+        0.005, ge=0, le=1, description="fraction of force-torque samples allowed at or beyond the range"
+    )
+    max_drop_fraction: float = Field(
+        0.2, ge=0, le=1, description="1 - actual/expected sample count allowed per stream"
+    )
+    max_nonmonotonic_fraction: float = Field(
+        0.01, ge=0, le=1, description="fraction of backwards timestamp steps (after de-duplication)"
+    )
+    discrepancy_warn_ms: float = Field(20.0, gt=0, description="cross-modal discrepancy warning level")
+    discrepancy_reject_ms: float = Field(50.0, gt=0, description="cross-modal discrepancy hard limit")
+    max_gap_periods: float = Field(4.0, gt=0, description="longest gap per stream, in nominal periods")
+    max_latency_ms: float = Field(100.0, gt=0, description="device-to-host latency limit (causality)")
+    min_duration_s: float = Field(1.0, gt=0, description="shortest usable common timeline")
+
+
+class AlignConfig(_Strict):
+    """Alignment settings."""
+
+    control_hz: Literal[10, 20] = Field(10, description="control rate of the common timeline (10 or 20 Hz)")
+    max_staleness_periods: float = Field(
+        4.0, gt=0, description="a chosen sample older than this many native periods is marked invalid"
+    )
+
+
+class ExportConfig(_Strict):
+    """Export settings."""
+
+    dataset: str = Field("databuild_demo", pattern=r"^[a-z][a-z0-9_]{0,63}$", description="dataset name")
+    version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="export version (semver)")
+    gzip_level: int = Field(4, ge=0, le=9, description="HDF5 gzip level of exported arrays")
+    split_fractions: tuple[float, float, float] = Field(
+        (0.8, 0.1, 0.1), description="train/val/test fractions"
+    )
+
+    @field_validator("split_fractions")
+    @classmethod
+    def _sum_to_one(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if abs(sum(v) - 1.0) > 1e-9 or min(v) < 0:
+            raise ValueError("split_fractions must be three non-negative numbers summing to 1")
+        return v
+
+
+class RunnerConfig(_Strict):
+    """Where the flow's tasks run."""
+
+    kind: Literal["threads", "dask"] = Field("threads", description="threads (local) or dask")
+    max_workers: int = Field(2, ge=1, description="thread pool size or local Dask workers")
+    dask_address: str | None = Field(None, description="scheduler address; none starts a LocalCluster")
+
+
+class PipelineConfig(_Strict):
+    """The whole of ``conf/pipeline.yaml``."""
+
+    paths: PathsConfig = PathsConfig()
+    modalities: str = Field("modalities.yaml", description="modality spec, relative to this file")
+    robots_dir: str = Field("robots", description="robot descriptions, relative to this file")
+    validation: ValidationConfig = ValidationConfig()
+    alignment: AlignConfig = AlignConfig()
+    export: ExportConfig = ExportConfig()
+    runner: RunnerConfig = RunnerConfig()
+
+    def slice(self, *dotted: str) -> dict[str, Any]:
+        """The sub-dicts a stage reads, by dotted name; cache keys hash exactly this."""
+        full = self.model_dump(mode="json")
+        out: dict[str, Any] = {}
+        for name in dotted:
+            node: Any = full
+            for part in name.split("."):
+                node = node[part]
+            out[name] = node
+        return out
+
+
+def format_validation_errors(path: Path, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"])
+        lines.append(f"{path}: key '{key}': {e['msg']} (got {e.get('input')!r}); fix it in {path.name}")
+    return "; ".join(lines)
+
+
+def load_yaml(path: Path) -> Any:
+    """Parse a YAML file, turning every failure into a ConfigError that names the file and line."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML{where}: {getattr(exc, 'problem', exc)}") from exc
+
+
+def load_pipeline_config(path: Path) -> PipelineConfig:
+    """Load and validate ``pipeline.yaml``; raise ConfigError naming the key and the fix."""
+    data = load_yaml(path)
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_errors(path, exc)) from exc

@@ -1,0 +1,90 @@
+"""The contract's HDF5 export (contract 2.2): one aligned episode per file, generated from the spec."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from tasks.atomic import atomic_path
+from tasks.modality_spec import ModalitySpec
+from tasks.processed_io import get_json
+from tasks.vocab import EXPORT_FORMAT, ModalityKind
+
+STAGE_VERSION = 1
+
+
+def dataset_shapes(processed: list[Path], spec: ModalitySpec) -> dict[str, tuple[int, ...]]:
+    """Per-sample shape of every modality over the dataset, so a missing one can be zero-filled.
+
+    Raises:
+        ValueError: when two episodes disagree on a modality's shape (name both).
+    """
+    shapes: dict[str, tuple[int, ...]] = {}
+    seen_in: dict[str, str] = {}
+    for path in processed:
+        with h5py.File(path, "r") as f:
+            for m in spec.modalities:
+                key = f"streams/{m.name}/data"
+                if key in f:
+                    shape = tuple(int(s) for s in f[key].shape[1:])
+                    if m.name in shapes and shapes[m.name] != shape:
+                        raise ValueError(
+                            f"{m.name}: {path.name} has shape {shape} but {seen_in[m.name]} has {shapes[m.name]}; "
+                            "an export needs one shape per modality (resize at ingest or split the dataset)"
+                        )
+                    shapes.setdefault(m.name, shape)
+                    seen_in.setdefault(m.name, path.name)
+    return shapes
+
+
+def _dtype(kind: ModalityKind, declared: str) -> np.dtype:
+    return np.dtype(np.float32 if kind == ModalityKind.DEPTH else declared)
+
+
+def write_export_episode(
+    out: Path,
+    processed: Path,
+    spec: ModalitySpec,
+    shapes: dict[str, tuple[int, ...]],
+    *,
+    extra_metadata: dict[str, Any],
+    gzip_level: int,
+) -> None:
+    """Write one export episode from its processed file, atomically."""
+    comp = {"compression": "gzip", "compression_opts": gzip_level}
+    with h5py.File(processed, "r") as src, atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+        T = int(src["timestamps_ns"].shape[0])
+        f.attrs["format"] = EXPORT_FORMAT
+        f.attrs["language_instruction"] = src.attrs["language_instruction"]
+        f.create_dataset("timestamps_ns", data=src["timestamps_ns"][()])
+        obs = f.create_group("observations")
+        names, mask = [], []
+        for m in spec.modalities:
+            key = f"streams/{m.name}/data"
+            present = key in src
+            if m.name not in shapes:
+                continue  # no episode of the dataset has it: nothing to zero-fill against
+            shape = (T, *shapes[m.name])
+            data = src[key][()] if present else np.zeros(shape, _dtype(m.kind, m.dtype))
+            chunks = (1, *shape[1:]) if len(shape) >= 3 and T > 0 else None
+            ds = obs.create_dataset(m.name, data=data.astype(_dtype(m.kind, m.dtype), copy=False), chunks=chunks, **comp)
+            ds.attrs["units"] = m.units
+            ds.attrs["frame"] = m.frame
+            names.append(m.name)
+            mask.append(present)
+        kin = src["kinematics"]
+        obs.create_dataset("state", data=kin["ee_pose"][()], **comp)
+        obs["state"].attrs["names"] = np.array(["x", "y", "z", "qx", "qy", "qz", "qw"], dtype=h5py.string_dtype())
+        f.create_dataset("actions", data=kin["action"][()], **comp)
+        f["actions"].attrs["names"] = np.array(
+            ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"], dtype=h5py.string_dtype()
+        )
+        f.create_dataset("action_joint", data=kin["action_joint"][()], **comp)
+        f.create_dataset("modality_mask", data=np.array(mask, dtype=bool))
+        f["modality_mask"].attrs["names"] = np.array(names, dtype=h5py.string_dtype())
+        meta = {**get_json(src, "metadata"), **extra_metadata}
+        f.create_dataset("metadata", data=json.dumps(meta, sort_keys=True), dtype=h5py.string_dtype())

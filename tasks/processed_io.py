@@ -1,0 +1,141 @@
+"""HDF5 layout of aligned and processed episodes (documented in data/README.md).
+
+An aligned file holds ``/timestamps_ns``, ``/streams/<name>/{data,staleness_ns,valid,source_index}``
+(attrs: ``kind``, units, frame, rate_hz, names), ``/native/<name>/{data,timestamps_ns}`` and
+``/force_torque_window/{mean,max_norm}``. A processed file is the aligned layout plus
+``/kinematics``, ``/modality_mask`` and the JSON records ``/metadata``, ``/validation``,
+``/provenance``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from tasks.atomic import atomic_path
+from tasks.episode import AlignedEpisode, AlignedStream, NativeStream
+from tasks.vocab import PROCESSED_FORMAT, StreamKind
+
+ALIGNED_FORMAT = "aligned-episode/1"
+_IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 1}
+
+
+def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
+    for k, v in attrs.items():
+        if isinstance(v, (list, tuple)) and v and all(isinstance(x, str) for x in v):
+            obj.attrs[k] = np.array(v, dtype=h5py.string_dtype())
+        elif isinstance(v, (dict, list, tuple)):
+            obj.attrs[k] = json.dumps(v)
+        elif v is not None:
+            obj.attrs[k] = v
+
+
+def put_array(group: h5py.Group, name: str, data: np.ndarray, **kw: Any) -> h5py.Dataset:
+    """Create a dataset, chunked per frame and compressed when it is an image stack."""
+    if data.ndim >= 3 and data.shape[0] > 0:
+        kw = {**_IMAGE_COMPRESSION, "chunks": (1, *data.shape[1:]), **kw}
+    return group.create_dataset(name, data=data, **kw)
+
+
+def put_json(f: h5py.File, name: str, obj: Any) -> None:
+    """Store a JSON record as a scalar UTF-8 string dataset."""
+    if name in f:
+        del f[name]
+    f.create_dataset(name, data=json.dumps(obj, sort_keys=True), dtype=h5py.string_dtype())
+
+
+def get_json(f: h5py.File, name: str) -> Any:
+    """Read a JSON record written by ``put_json``."""
+    raw = f[name][()]
+    return json.loads(raw.decode("utf-8") if isinstance(raw, bytes) else raw)
+
+
+def write_aligned(path: Path, aligned: AlignedEpisode, stream_attrs: dict[str, dict[str, Any]]) -> None:
+    """Write an aligned episode atomically; ``stream_attrs`` carries each stream's raw attributes."""
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = ALIGNED_FORMAT
+        f.attrs["episode_id"] = aligned.episode_id
+        f.attrs["control_hz"] = aligned.control_hz
+        f.create_dataset("timestamps_ns", data=aligned.timestamps_ns)
+        streams = f.create_group("streams")
+        for kind, group in ((StreamKind.OBSERVATION, aligned.observations), (StreamKind.ACTION, aligned.actions)):
+            for name, s in group.items():
+                g = streams.create_group(name)
+                _put_attrs(g, {**stream_attrs.get(name, {}), "kind": kind.value})
+                put_array(g, "data", s.data)
+                g.create_dataset("staleness_ns", data=s.staleness_ns)
+                g.create_dataset("valid", data=s.valid)
+                g.create_dataset("source_index", data=s.source_index)
+        native = f.create_group("native")
+        for name, n in aligned.native.items():
+            g = native.create_group(name)
+            g.create_dataset("data", data=n.data, compression="gzip", compression_opts=1)
+            g.create_dataset("timestamps_ns", data=n.timestamps_ns, compression="gzip", compression_opts=1)
+        if aligned.ft_window_mean is not None:
+            w = f.create_group("force_torque_window")
+            w.create_dataset("mean", data=aligned.ft_window_mean)
+            w.create_dataset("max_norm", data=aligned.ft_window_max_norm)
+
+
+def read_aligned(path: Path) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]:
+    """Read an aligned (or processed) episode back into containers plus per-stream attributes."""
+    with h5py.File(path, "r") as f:
+        obs: dict[str, AlignedStream] = {}
+        act: dict[str, AlignedStream] = {}
+        attrs: dict[str, dict[str, Any]] = {}
+        for name, g in f["streams"].items():
+            a = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+            a = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in a.items()}
+            attrs[name] = a
+            s = AlignedStream(
+                data=g["data"][()], source_index=g["source_index"][()], staleness_ns=g["staleness_ns"][()],
+                valid=g["valid"][()],
+            )
+            (obs if a.get("kind") == StreamKind.OBSERVATION.value else act)[name] = s
+        native = {n: NativeStream(g["data"][()], g["timestamps_ns"][()]) for n, g in f["native"].items()}
+        win = f.get("force_torque_window")
+        aligned = AlignedEpisode(
+            episode_id=str(f.attrs["episode_id"]),
+            timestamps_ns=f["timestamps_ns"][()],
+            control_hz=float(f.attrs["control_hz"]),
+            observations=obs,
+            actions=act,
+            native=native,
+            ft_window_mean=None if win is None else win["mean"][()],
+            ft_window_max_norm=None if win is None else win["max_norm"][()],
+        )
+    return aligned, attrs
+
+
+def write_processed(
+    path: Path,
+    aligned_path: Path,
+    *,
+    language_instruction: str,
+    metadata: dict[str, Any],
+    validation: dict[str, Any],
+    provenance: dict[str, Any],
+    kinematics: dict[str, np.ndarray],
+    modality_names: tuple[str, ...],
+    modality_mask: np.ndarray,
+) -> None:
+    """Assemble the processed episode: the aligned arrays (copied chunk-for-chunk) plus records."""
+    with atomic_path(path) as tmp, h5py.File(aligned_path, "r") as src, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = PROCESSED_FORMAT
+        for key in ("episode_id", "control_hz"):
+            f.attrs[key] = src.attrs[key]
+        f.attrs["language_instruction"] = language_instruction
+        for name in src:
+            src.copy(src[name], f, name=name)
+        kin = f.create_group("kinematics")
+        for name, arr in kinematics.items():
+            kin.create_dataset(name, data=arr)
+        f.create_dataset("modality_mask", data=modality_mask.astype(bool))
+        f["modality_mask"].attrs["names"] = np.array(modality_names, dtype=h5py.string_dtype())
+        put_json(f, "metadata", metadata)
+        put_json(f, "validation", validation)
+        put_json(f, "provenance", provenance)

@@ -1,0 +1,114 @@
+"""One vocabulary for keys, enums and fixed names (like ``rlds_types``): no scattered literals."""
+
+from __future__ import annotations
+
+import re
+from enum import Enum
+
+RAW_FORMAT = "raw-episode/1"
+PROCESSED_FORMAT = "processed-episode/1"
+EXPORT_FORMAT = "export-episode/1"
+
+#: Pattern every ``episode_id`` and ``session_id`` must match (contract 1).
+ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+NS_PER_S = 1_000_000_000
+
+
+class StreamKind(str, Enum):
+    """Where a stream lives in a raw episode file."""
+
+    OBSERVATION = "observations"
+    ACTION = "actions"
+
+
+class Encoding(str, Enum):
+    """Image storage encodings of the raw contract."""
+
+    RAW = "raw"
+    PNG = "png"
+    JPEG = "jpeg"
+
+
+class ColorOrder(str, Enum):
+    """Channel order of stored color images (OpenCV rigs write BGR)."""
+
+    RGB = "rgb"
+    BGR = "bgr"
+
+
+class ModalityKind(str, Enum):
+    """What kind of signal a modality is; decides decoding, alignment and export."""
+
+    RGB = "rgb"
+    DEPTH = "depth"
+    VECTOR = "vector"
+
+
+class Mount(str, Enum):
+    """Camera mounting: static cameras carry ``T_base_camera``, wrist cameras ``T_ee_camera``."""
+
+    STATIC = "static"
+    WRIST = "wrist"
+
+
+class Status(str, Enum):
+    """Episode outcome in ``report.json``."""
+
+    OK = "ok"
+    FLAGGED = "flagged"
+    REJECTED = "rejected"
+
+
+class Severity(str, Enum):
+    """What a failed check does to its episode."""
+
+    REJECT = "reject"  # hard defect: never exported
+    FLAG = "flag"  # goes to the review queue
+    WARN = "warn"  # carried in the report only
+
+
+class Check(str, Enum):
+    """Names of validation checks as they appear in ``report.json``."""
+
+    READABLE = "readable"
+    EPISODE_ID = "episode_id"
+    METADATA = "metadata"
+    CALIBRATION = "calibration"
+    ROBOT = "robot"
+    REQUIRED_MODALITIES = "required_modalities"
+    FINITE = "finite_values"
+    BLACK_FRAMES = "black_frames"
+    FT_SATURATION = "ft_saturation"
+    SAMPLE_COUNT = "sample_count"
+    MONOTONIC = "timestamps_monotonic"
+    DISCREPANCY = "cross_modal_discrepancy"
+    LONGEST_GAP = "longest_gap"
+    CAUSALITY = "causality"
+    TIMELINE = "timeline"
+    INTERNAL = "internal_error"
+
+
+class Stage(str, Enum):
+    """Pipeline stages, in order. Cache folders and report keys use these names."""
+
+    INGEST = "ingest"
+    VALIDATE = "validate"
+    ALIGN = "align"
+    KINEMATICS = "kinematics"
+    PROCESS = "process"
+    SPLITS = "splits"
+    EXPORT_HDF5 = "export_hdf5"
+    REPORT = "report"
+
+
+class Split(str, Enum):
+    """Dataset splits."""
+
+    TRAIN = "train"
+    VAL = "val"
+    TEST = "test"
+
+
+# Metadata keys (contract 1.1).
+META_REQUIRED = ("episode_id", "task_id", "robot", "rig_id", "operator_id", "success", "recorded_at")
