@@ -174,7 +174,7 @@ def _clean(eid: str, name: str, stream: Stream, offset_ns: int) -> tuple[np.ndar
             f"episode {eid!r}: stream {name!r} has {stream.data.shape[0]} samples "
             f"but {ts.shape[0]} timestamps"
         )
-    order = np.argsort(ts, kind="stable")
+    order = clean_order(ts)  # (M,) int64
     return ts[order], order
 
 
