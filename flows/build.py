@@ -31,7 +31,9 @@ def _guarded(stage: str, fn: Callable[[Record, BuildContext], Record], rec: Reco
         return fn(rec, ctx)
     except Exception as exc:  # noqa: BLE001 - one bad episode never stops the build
         get_run_logger().error("stage %s failed on %s:\n%s", stage, rec["file"], traceback.format_exc())
-        return episode_stages.reject(rec, Check.INTERNAL, f"unexpected error in stage {stage}: {type(exc).__name__}: {exc}")
+        return episode_stages.reject(
+            rec, Check.INTERNAL, f"unexpected error in stage {stage}: {type(exc).__name__}: {exc}"
+        )
 
 
 _TASK_OPTS = {"cache_policy": NO_CACHE, "persist_result": False}
@@ -87,8 +89,12 @@ def _settle(future: PrefectFuture, rec: Record) -> Record:
 
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
 def build_dataset(
-    raw_root: str, calib_root: str, out_root: str, config_path: str,
-    dataset: str | None = None, version: str | None = None,
+    raw_root: str,
+    calib_root: str,
+    out_root: str,
+    config_path: str,
+    dataset: str | None = None,
+    version: str | None = None,
 ) -> Record:
     """Build the dataset from raw: every parameter of the build is a flow parameter."""
     started = time.perf_counter()
@@ -98,15 +104,17 @@ def build_dataset(
     for stage in PIPELINE:
         futures = stage.map(futures, ctx=unmapped(ctx))
     settled = [_settle(f, r) for f, r in zip(futures, records, strict=True)]
-    report = assemble_task(
-        settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started
-    )
+    report = assemble_task(settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started)
     return report
 
 
 def run_build(
-    raw_root: Path, calib_root: Path, out_root: Path, config_path: Path,
-    dataset: str | None = None, version: str | None = None,
+    raw_root: Path,
+    calib_root: Path,
+    out_root: Path,
+    config_path: Path,
+    dataset: str | None = None,
+    version: str | None = None,
 ) -> Record:
     """Run the flow with the task runner the config asks for."""
     ctx = load_context(raw_root, calib_root, out_root, config_path)
@@ -114,9 +122,13 @@ def run_build(
     if runner.kind == "dask":
         from prefect_dask import DaskTaskRunner
 
-        kwargs = {"address": runner.dask_address} if runner.dask_address else {
-            "cluster_kwargs": {"n_workers": runner.max_workers, "threads_per_worker": 1, "dashboard_address": None}
-        }
+        kwargs = (
+            {"address": runner.dask_address}
+            if runner.dask_address
+            else {
+                "cluster_kwargs": {"n_workers": runner.max_workers, "threads_per_worker": 1, "dashboard_address": None}
+            }
+        )
         task_runner: Any = DaskTaskRunner(**kwargs)
     else:
         task_runner = ThreadPoolTaskRunner(max_workers=runner.max_workers)

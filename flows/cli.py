@@ -38,13 +38,16 @@ def _simulate(args: argparse.Namespace) -> int:
     from tasks.simulate import simulate
 
     try:
-        labels = simulate(args.out, episodes=args.episodes, seed=args.seed, faults=args.faults,
-                          image_size=args.image_size)
+        labels = simulate(
+            args.out, episodes=args.episodes, seed=args.seed, faults=args.faults, image_size=args.image_size
+        )
     except ValueError as exc:
         return _fail(str(exc))
     faulty = sum(1 for e in labels["episodes"].values() if e["faults"])
-    print(f"simulated {len(labels['episodes'])} episodes ({faulty} with faults) into {args.out}/raw, "
-          f"calibration in {args.out}/calib, truth in {args.out}/labels.json")
+    print(
+        f"simulated {len(labels['episodes'])} episodes ({faulty} with faults) into {args.out}/raw, "
+        f"calibration in {args.out}/calib, truth in {args.out}/labels.json"
+    )
     return 0
 
 
@@ -69,8 +72,10 @@ def print_summary(report: dict[str, Any], out_root: Path) -> None:
     con.print(st)
     s = report["summary"]
     export = out_root / "export" / report["dataset"] / report["version"]
-    con.print(f"ok {s['ok']}  flagged {s['flagged']}  rejected {s['rejected']}  of {s['episodes']}; "
-              f"wall time {s['wall_seconds']:.1f} s")
+    con.print(
+        f"ok {s['ok']}  flagged {s['flagged']}  rejected {s['rejected']}  of {s['episodes']}; "
+        f"wall time {s['wall_seconds']:.1f} s"
+    )
     for n in report.get("notes", []):
         con.print(f"note: {n}")
     con.print(f"processed episodes: {out_root / 'processed'}")

@@ -30,8 +30,11 @@ PLACEHOLDER_NOTE = (
 def assign_splits(records: list[dict[str, Any]], ctx: BuildContext) -> dict[str, str]:
     """episode_id -> split for every exportable (``ok``) episode."""
     frac = ctx.cfg.export.split_fractions
-    return {r["episode_id"]: splits_mod.hash_split(r["episode_id"], frac).value
-            for r in records if r["status"] == Status.OK.value}
+    return {
+        r["episode_id"]: splits_mod.hash_split(r["episode_id"], frac).value
+        for r in records
+        if r["status"] == Status.OK.value
+    }
 
 
 def _export_episodes(
@@ -43,23 +46,38 @@ def _export_episodes(
     counts = {"computed": 0, "cached": 0}
     for r in ok:
         eid, split = r["episode_id"], splits[r["episode_id"]]
-        extra = {"split": split, "calibration_id": r["calibration"]["calibration_id"],
-                 "calibration_revision": r["calibration"]["revision"], "urdf_sha256": r["robot"]["urdf_sha256"],
-                 "ee_frame": r["robot"]["ee_frame"]}
+        extra = {
+            "split": split,
+            "calibration_id": r["calibration"]["calibration_id"],
+            "calibration_revision": r["calibration"]["revision"],
+            "urdf_sha256": r["robot"]["urdf_sha256"],
+            "ee_frame": r["robot"]["ee_frame"],
+        }
         key = stage_key(
-            Stage.EXPORT_HDF5.value, export_mod.STAGE_VERSION, ctx.cfg.slice("export.gzip_level"),
-            {"process": r["stages"]["process"]["key"], "spec": ctx.spec_sha256,
-             "shapes": {k: list(v) for k, v in shapes.items()}, "extra": extra},
+            Stage.EXPORT_HDF5.value,
+            export_mod.STAGE_VERSION,
+            ctx.cfg.slice("export.gzip_level"),
+            {
+                "process": r["stages"]["process"]["key"],
+                "spec": ctx.spec_sha256,
+                "shapes": {k: list(v) for k, v in shapes.items()},
+                "extra": extra,
+            },
         )
         hit = ctx.cache.lookup(Stage.EXPORT_HDF5.value, key)
         if hit is None:
             with ctx.cache.build(Stage.EXPORT_HDF5.value, key) as d:
                 export_mod.write_export_episode(
-                    d / f"{eid}.h5", Path(r["paths"]["processed"]), ctx.spec, shapes,
-                    extra_metadata=extra, gzip_level=ctx.cfg.export.gzip_level,
+                    d / f"{eid}.h5",
+                    Path(r["paths"]["processed"]),
+                    ctx.spec,
+                    shapes,
+                    extra_metadata=extra,
+                    gzip_level=ctx.cfg.export.gzip_level,
                 )
-                ctx.cache.write_record(d, {"stage": Stage.EXPORT_HDF5.value, "key": key,
-                                           "outputs": {"episode": f"{eid}.h5"}, "info": {}})
+                ctx.cache.write_record(
+                    d, {"stage": Stage.EXPORT_HDF5.value, "key": key, "outputs": {"episode": f"{eid}.h5"}, "info": {}}
+                )
             counts["computed"] += 1
         else:
             counts["cached"] += 1
@@ -125,20 +143,29 @@ def assemble_dataset(
         counts: dict[str, int] = {}
         for s in splits.values():
             counts[s] = counts.get(s, 0) + 1
-        write_json_atomic(staging / "splits.json", {"method": splits_mod.METHOD, "note": PLACEHOLDER_NOTE,
-                                                    "episodes": splits, "counts": counts})
+        write_json_atomic(
+            staging / "splits.json",
+            {"method": splits_mod.METHOD, "note": PLACEHOLDER_NOTE, "episodes": splits, "counts": counts},
+        )
         write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
         _copy_assets(records, ctx, staging)
-        stages = stage_totals(records, {
-            Stage.SPLITS.value: {"computed": 1, "cached": 0, "seconds": t_splits},
-            Stage.EXPORT_HDF5.value: exp,
-        })
+        stages = stage_totals(
+            records,
+            {
+                Stage.SPLITS.value: {"computed": 1, "cached": 0, "seconds": t_splits},
+                Stage.EXPORT_HDF5.value: exp,
+            },
+        )
         t_rep = time.perf_counter()
-        report = build_report(dataset, version, records, splits, stages, [PLACEHOLDER_NOTE],
-                              wall_seconds=time.perf_counter() - started)
-        report["stages"][Stage.REPORT.value] = {"computed": 1, "cached": 0,
-                                                "seconds": round(time.perf_counter() - t_rep, 4)}
+        report = build_report(
+            dataset, version, records, splits, stages, [PLACEHOLDER_NOTE], wall_seconds=time.perf_counter() - started
+        )
+        report["stages"][Stage.REPORT.value] = {
+            "computed": 1,
+            "cached": 0,
+            "seconds": round(time.perf_counter() - t_rep, 4),
+        }
         write_json_atomic(staging / "report.json", report)
         publish(staging, root / version)
     finally:

@@ -51,9 +51,22 @@ def new_record(raw_root: Path, path: Path) -> dict[str, Any]:
 
 def reject(rec: dict[str, Any], check: Check, detail: str, value: float | None = None) -> dict[str, Any]:
     """A record rejected by ``check`` (the reason names the check)."""
-    checks = {**rec["checks"], check.value: {"passed": False, "value": value, "threshold": None,
-                                             "severity": Severity.REJECT.value, "detail": detail}}
-    return {**rec, "status": Status.REJECTED.value, "checks": checks, "reasons": [*rec["reasons"], f"{check.value}: {detail}"]}
+    checks = {
+        **rec["checks"],
+        check.value: {
+            "passed": False,
+            "value": value,
+            "threshold": None,
+            "severity": Severity.REJECT.value,
+            "detail": detail,
+        },
+    }
+    return {
+        **rec,
+        "status": Status.REJECTED.value,
+        "checks": checks,
+        "reasons": [*rec["reasons"], f"{check.value}: {detail}"],
+    }
 
 
 def _timed(rec: dict[str, Any], stage: Stage, key: str, cached: bool, t0: float) -> dict[str, Any]:
@@ -66,6 +79,7 @@ def _done(rec: dict[str, Any]) -> bool:
 
 
 # --- ingest -----------------------------------------------------------------------------------
+
 
 def ingest(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     """Read and decode the raw file into the cache's normalised form (RGB, raw encoding)."""
@@ -89,13 +103,18 @@ def ingest(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
                 info["error"] = {"check": exc.check.value, "detail": "; ".join(exc.problems)}
             else:
                 normal = {
-                    n: replace(s, attrs={**s.attrs, "encoding": Encoding.RAW.value, "color_order": ColorOrder.RGB.value})
-                    if s.data.ndim == 4 else s
+                    n: replace(
+                        s, attrs={**s.attrs, "encoding": Encoding.RAW.value, "color_order": ColorOrder.RGB.value}
+                    )
+                    if s.data.ndim == 4
+                    else s
                     for n, s in ep.observations.items()
                 }
                 write_raw_episode(d / f"{ep.episode_id}.h5", replace(ep, observations=normal), compression="lzf")
                 outputs["episode"] = f"{ep.episode_id}.h5"
-                info.update(episode_id=ep.episode_id, metadata=ep.metadata, language_instruction=ep.language_instruction)
+                info.update(
+                    episode_id=ep.episode_id, metadata=ep.metadata, language_instruction=ep.language_instruction
+                )
             hit = {"stage": Stage.INGEST.value, "key": key, "outputs": outputs, "info": info}
             ctx.cache.write_record(d, hit)
         cached = False
@@ -115,6 +134,7 @@ def ingest(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
 
 
 # --- calibration ------------------------------------------------------------------------------
+
 
 def _calibration(rec: dict[str, Any], ctx: BuildContext) -> CalibrationFile:
     meta = rec["metadata"]
@@ -139,6 +159,7 @@ def _calib_slice(cf: CalibrationFile) -> dict[str, Any]:
 
 # --- validate ---------------------------------------------------------------------------------
 
+
 def validate(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     """Hard checks on the ingested episode; decides rejected vs not."""
     if _done(rec):
@@ -151,9 +172,15 @@ def validate(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     rec = {**rec, "calibration": cf.ref, "calibration_path": str(cf.path)}
     cal = _calib_slice(cf)
     key = stage_key(
-        Stage.VALIDATE.value, validate_mod.STAGE_VERSION, ctx.cfg.slice("validation"),
-        {"ingest": rec["stages"]["ingest"]["key"], "spec": ctx.spec_sha256,
-         "clock_offsets": cal["clock_offsets"], "ft_range": cal["ft_range"]},
+        Stage.VALIDATE.value,
+        validate_mod.STAGE_VERSION,
+        ctx.cfg.slice("validation"),
+        {
+            "ingest": rec["stages"]["ingest"]["key"],
+            "spec": ctx.spec_sha256,
+            "clock_offsets": cal["clock_offsets"],
+            "ft_range": cal["ft_range"],
+        },
     )
     hit = ctx.cache.lookup(Stage.VALIDATE.value, key)
     cached = hit is not None
@@ -173,13 +200,23 @@ def validate(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
             ctx.cache.write_record(d, hit)
     rec = _timed(rec, Stage.VALIDATE, key, cached, t0)
     info = hit["info"]
-    warnings = [f"{n}: {c['detail']}" for n, c in info["checks"].items()
-                if not c["passed"] and c["severity"] == Severity.WARN.value]
-    return {**rec, "status": info["status"], "checks": {**rec["checks"], **info["checks"]},
-            "reasons": [*rec["reasons"], *info["reasons"]], "warnings": warnings, "metrics": info["metrics"]}
+    warnings = [
+        f"{n}: {c['detail']}"
+        for n, c in info["checks"].items()
+        if not c["passed"] and c["severity"] == Severity.WARN.value
+    ]
+    return {
+        **rec,
+        "status": info["status"],
+        "checks": {**rec["checks"], **info["checks"]},
+        "reasons": [*rec["reasons"], *info["reasons"]],
+        "warnings": warnings,
+        "metrics": info["metrics"],
+    }
 
 
 # --- align ------------------------------------------------------------------------------------
+
 
 def align(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     """Resample every stream to the control timeline (cache: ``aligned.h5``)."""
@@ -188,10 +225,16 @@ def align(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     t0 = time.perf_counter()
     cal = _calib_slice_from_rec(rec, ctx)
     key = stage_key(
-        Stage.ALIGN.value, align_mod.STAGE_VERSION, ctx.cfg.slice("alignment"),
-        {"ingest": rec["stages"]["ingest"]["key"], "required": list(ctx.spec.required),
-         "clock_offsets": cal["clock_offsets"], "depth_scales": cal["depth_scales"],
-         "ft_zero_offset": cal["ft_zero_offset"]},
+        Stage.ALIGN.value,
+        align_mod.STAGE_VERSION,
+        ctx.cfg.slice("alignment"),
+        {
+            "ingest": rec["stages"]["ingest"]["key"],
+            "required": list(ctx.spec.required),
+            "clock_offsets": cal["clock_offsets"],
+            "depth_scales": cal["depth_scales"],
+            "ft_zero_offset": cal["ft_zero_offset"],
+        },
     )
     hit = ctx.cache.lookup(Stage.ALIGN.value, key)
     cached = hit is not None
@@ -200,9 +243,13 @@ def align(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
             raw = read_raw_episode(Path(rec["paths"]["ingested"]))
             try:
                 aligned = align_mod.align(
-                    raw, cal["clock_offsets"], control_hz=ctx.cfg.alignment.control_hz, required=ctx.spec.required,
+                    raw,
+                    cal["clock_offsets"],
+                    control_hz=ctx.cfg.alignment.control_hz,
+                    required=ctx.spec.required,
                     max_staleness_periods=ctx.cfg.alignment.max_staleness_periods,
-                    depth_scales=cal["depth_scales"], ft_zero_offset=cal["ft_zero_offset"],
+                    depth_scales=cal["depth_scales"],
+                    ft_zero_offset=cal["ft_zero_offset"],
                 )
             except align_mod.AlignError as exc:
                 info: dict[str, Any] = {"error": str(exc)}
@@ -227,6 +274,7 @@ def _calib_slice_from_rec(rec: dict[str, Any], ctx: BuildContext) -> dict[str, A
 
 # --- kinematics -------------------------------------------------------------------------------
 
+
 def kinematics(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     """FK of the aligned joints: EE state, 7-D delta EE action, joint-space action."""
     if _done(rec):
@@ -240,9 +288,15 @@ def kinematics(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
         return reject(rec, Check.ROBOT, str(exc))
     urdf_sha = file_sha256(urdf, ctx.cache.root / "fingerprints")
     key = stage_key(
-        Stage.KINEMATICS.value, kin_mod.STAGE_VERSION + 100 * actions_mod.STAGE_VERSION, {},
-        {"align": rec["stages"]["align"]["key"], "urdf_sha256": urdf_sha, "ee_frame": calib.robot.ee_frame,
-         "robot_conf": robot_sha},
+        Stage.KINEMATICS.value,
+        kin_mod.STAGE_VERSION + 100 * actions_mod.STAGE_VERSION,
+        {},
+        {
+            "align": rec["stages"]["align"]["key"],
+            "urdf_sha256": urdf_sha,
+            "ee_frame": calib.robot.ee_frame,
+            "robot_conf": robot_sha,
+        },
     )
     hit = ctx.cache.lookup(Stage.KINEMATICS.value, key)
     cached = hit is not None
@@ -296,6 +350,7 @@ def compute_kinematics(aligned, attrs, urdf: Path, ee_frame: str, robot_conf: di
 
 # --- process ----------------------------------------------------------------------------------
 
+
 def process(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
     """Assemble ``processed/<episode_id>.h5`` from the aligned arrays, FK and the records."""
     if _done(rec):
@@ -314,12 +369,20 @@ def process(rec: dict[str, Any], ctx: BuildContext) -> dict[str, Any]:
                 kin = {n: f[n][()] for n in f}
             mask = np.array([n in present for n in ctx.spec.names])
             write_processed(
-                d / f"{eid}.h5", Path(rec["paths"]["aligned"]),
-                language_instruction=rec["language_instruction"], metadata=rec["metadata"],
+                d / f"{eid}.h5",
+                Path(rec["paths"]["aligned"]),
+                language_instruction=rec["language_instruction"],
+                metadata=rec["metadata"],
                 validation={"status": rec["status"], "checks": rec["checks"], "metrics": rec.get("metrics", {})},
-                provenance={"raw_file": rec["file"], "stage_keys": upstream, "calibration": rec["calibration"],
-                            "robot": rec["robot"]},
-                kinematics=kin, modality_names=ctx.spec.names, modality_mask=mask,
+                provenance={
+                    "raw_file": rec["file"],
+                    "stage_keys": upstream,
+                    "calibration": rec["calibration"],
+                    "robot": rec["robot"],
+                },
+                kinematics=kin,
+                modality_names=ctx.spec.names,
+                modality_mask=mask,
             )
             hit = {"stage": Stage.PROCESS.value, "key": key, "outputs": {"processed": f"{eid}.h5"}, "info": {}}
             ctx.cache.write_record(d, hit)

@@ -33,9 +33,7 @@ def _quoted(names: Sequence[str]) -> str:
     return ", ".join(repr(n) for n in names)
 
 
-def common_span(
-    raw: RawEpisode, clock_offsets: Mapping[str, int], required: Sequence[str]
-) -> tuple[int, int]:
+def common_span(raw: RawEpisode, clock_offsets: Mapping[str, int], required: Sequence[str]) -> tuple[int, int]:
     """Host-time interval covered by all required observation streams, after clock mapping.
 
     Cleaning only reorders and drops duplicates, so min and max host time are its first and last.
@@ -60,8 +58,7 @@ def common_span(
     if missing:
         present = _quoted(sorted(raw.observations)) or "none"
         raise AlignError(
-            f"episode {eid!r}: required observation stream(s) missing: {_quoted(missing)} "
-            f"(present: {present})"
+            f"episode {eid!r}: required observation stream(s) missing: {_quoted(missing)} (present: {present})"
         )
     times = {n: host_time_ns(raw.observations[n], clock_offsets.get(n, 0)) for n in required}
     empty = [n for n, t in times.items() if t.shape[0] == 0]
@@ -144,9 +141,7 @@ def window_stats(
     """
     data = np.asarray(data, dtype=np.float64)  # (N, D)
     if data.ndim != 2 or data.shape[1] < 3 or data.shape[0] != sample_ns.shape[0]:
-        raise AlignError(
-            f"window_stats needs (N, D>=3) data matching {sample_ns.shape[0]} stamps, got {data.shape}"
-        )
+        raise AlignError(f"window_stats needs (N, D>=3) data matching {sample_ns.shape[0]} stamps, got {data.shape}")
     n = data.shape[0]
     if grid_ns.shape[0] == 0:
         return np.zeros((0, data.shape[1])), np.zeros(0)
@@ -171,8 +166,7 @@ def _clean(eid: str, name: str, stream: Stream, offset_ns: int) -> tuple[np.ndar
     ts = host_time_ns(stream, offset_ns)  # (N,) int64 arrival order
     if ts.shape[0] != stream.data.shape[0]:
         raise AlignError(
-            f"episode {eid!r}: stream {name!r} has {stream.data.shape[0]} samples "
-            f"but {ts.shape[0]} timestamps"
+            f"episode {eid!r}: stream {name!r} has {stream.data.shape[0]} samples but {ts.shape[0]} timestamps"
         )
     order = clean_order(ts)  # (M,) int64
     return ts[order], order
@@ -270,9 +264,7 @@ def align(
     control_period = rate_to_period_ns(control_hz)
     scales = depth_scales or {}
 
-    def resample(
-        stream: Stream, ts: np.ndarray, data: np.ndarray, order: np.ndarray | None = None
-    ) -> AlignedStream:
+    def resample(stream: Stream, ts: np.ndarray, data: np.ndarray, order: np.ndarray | None = None) -> AlignedStream:
         limit = max_staleness_periods * _native_period_ns(stream, ts, control_period)
         return _resample(ts, data, grid, limit, order)
 

@@ -201,6 +201,4 @@ def resolve_urdf(calib_root: Path, conf_root: Path, urdf: str) -> Path:
         cand = base / rel
         if cand.is_file():
             return cand
-    raise CalibrationError(
-        f"robot.urdf '{urdf}' found neither under {calib_root} nor under {conf_root}; fix the path"
-    )
+    raise CalibrationError(f"robot.urdf '{urdf}' found neither under {calib_root} nor under {conf_root}; fix the path")

@@ -36,9 +36,7 @@ class ValidationConfig(_Strict):
     ft_saturation_max_fraction: float = Field(
         0.005, ge=0, le=1, description="fraction of force-torque samples allowed at or beyond the range"
     )
-    max_drop_fraction: float = Field(
-        0.2, ge=0, le=1, description="1 - actual/expected sample count allowed per stream"
-    )
+    max_drop_fraction: float = Field(0.2, ge=0, le=1, description="1 - actual/expected sample count allowed per stream")
     max_nonmonotonic_fraction: float = Field(
         0.01, ge=0, le=1, description="fraction of backwards timestamp steps (after de-duplication)"
     )
@@ -64,9 +62,7 @@ class ExportConfig(_Strict):
     dataset: str = Field("databuild_demo", pattern=r"^[a-z][a-z0-9_]{0,63}$", description="dataset name")
     version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="export version (semver)")
     gzip_level: int = Field(4, ge=0, le=9, description="HDF5 gzip level of exported arrays")
-    split_fractions: tuple[float, float, float] = Field(
-        (0.8, 0.1, 0.1), description="train/val/test fractions"
-    )
+    split_fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test fractions")
 
     @field_validator("split_fractions")
     @classmethod
@@ -108,6 +104,7 @@ class PipelineConfig(_Strict):
 
 
 def format_validation_errors(path: Path, err: ValidationError) -> str:
+    """One line per pydantic error: the file, the dotted key, what is wrong, where to fix it."""
     lines = []
     for e in err.errors():
         key = ".".join(str(p) for p in e["loc"])

@@ -71,7 +71,9 @@ def write_export_episode(
             shape = (T, *shapes[m.name])
             data = src[key][()] if present else np.zeros(shape, _dtype(m.kind, m.dtype))
             chunks = (1, *shape[1:]) if len(shape) >= 3 and T > 0 else None
-            ds = obs.create_dataset(m.name, data=data.astype(_dtype(m.kind, m.dtype), copy=False), chunks=chunks, **comp)
+            ds = obs.create_dataset(
+                m.name, data=data.astype(_dtype(m.kind, m.dtype), copy=False), chunks=chunks, **comp
+            )
             ds.attrs["units"] = m.units
             ds.attrs["frame"] = m.frame
             names.append(m.name)

@@ -38,7 +38,9 @@ class RobotModel:
             q[list(self.finger_q_index)] = gripper_width / 2.0
         return q
 
-    def frame_poses(self, q_arm: np.ndarray, frame: str | None = None, gripper_width: np.ndarray | None = None) -> np.ndarray:
+    def frame_poses(
+        self, q_arm: np.ndarray, frame: str | None = None, gripper_width: np.ndarray | None = None
+    ) -> np.ndarray:
         """Pose of ``frame`` (default: the ee frame) in the base frame per row of ``q_arm``.
 
         Args:
@@ -90,8 +92,9 @@ def continuous_quaternions(quat: np.ndarray) -> np.ndarray:
 def _load(urdf_sha256: str, urdf_text: str, ee_frame: str, joint_names: tuple[str, ...] | None) -> RobotModel:
     model = pin.buildModelFromXML(urdf_text)
     revolute = [
-        name for jid, name in enumerate(model.names) if jid > 0 and model.joints[jid].shortname() != "JointModelPZ"
-        and "finger" not in name
+        name
+        for jid, name in enumerate(model.names)
+        if jid > 0 and model.joints[jid].shortname() != "JointModelPZ" and "finger" not in name
     ]
     arm = tuple(joint_names) if joint_names else tuple(revolute)
     unknown = [j for j in arm if not model.existJointName(j)]

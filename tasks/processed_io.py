@@ -92,7 +92,9 @@ def read_aligned(path: Path) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]
             a = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in a.items()}
             attrs[name] = a
             s = AlignedStream(
-                data=g["data"][()], source_index=g["source_index"][()], staleness_ns=g["staleness_ns"][()],
+                data=g["data"][()],
+                source_index=g["source_index"][()],
+                staleness_ns=g["staleness_ns"][()],
                 valid=g["valid"][()],
             )
             (obs if a.get("kind") == StreamKind.OBSERVATION.value else act)[name] = s

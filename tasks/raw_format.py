@@ -70,13 +70,17 @@ def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> 
     attrs = {k: _py(v) for k, v in group.attrs.items()}
     ts = np.asarray(group["timestamps_ns"][()])
     if ts.ndim != 1 or not np.issubdtype(ts.dtype, np.integer):
-        raise RawEpisodeError(path, Check.READABLE, [f"{key}/timestamps_ns must be int64 (N,), got {ts.dtype} {ts.shape}"])
+        raise RawEpisodeError(
+            path, Check.READABLE, [f"{key}/timestamps_ns must be int64 (N,), got {ts.dtype} {ts.shape}"]
+        )
     dev = None
     if "device_timestamps_ns" in group:
         dev = np.asarray(group["device_timestamps_ns"][()]).astype(np.int64)
         if dev.shape != ts.shape:
             raise RawEpisodeError(
-                path, Check.READABLE, [f"{key}/device_timestamps_ns has {dev.shape[0]} samples, timestamps_ns {ts.shape[0]}"]
+                path,
+                Check.READABLE,
+                [f"{key}/device_timestamps_ns has {dev.shape[0]} samples, timestamps_ns {ts.shape[0]}"],
             )
     dset = group["data"]
     encoding = Encoding(attrs.get("encoding", Encoding.RAW.value))
@@ -93,7 +97,9 @@ def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> 
         raise RawEpisodeError(
             path, Check.READABLE, [f"{key}/data has {data.shape[0]} samples but timestamps_ns has {ts.shape[0]}"]
         )
-    return Stream(name=name, kind=kind, data=data, timestamps_ns=ts.astype(np.int64), device_timestamps_ns=dev, attrs=attrs)
+    return Stream(
+        name=name, kind=kind, data=data, timestamps_ns=ts.astype(np.int64), device_timestamps_ns=dev, attrs=attrs
+    )
 
 
 def _read_metadata(path: Path, f: h5py.File) -> dict[str, Any]:
@@ -104,7 +110,9 @@ def _read_metadata(path: Path, f: h5py.File) -> dict[str, Any]:
     try:
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise RawEpisodeError(path, Check.METADATA, [f"/metadata is not valid JSON ({exc.msg} at char {exc.pos})"]) from exc
+        raise RawEpisodeError(
+            path, Check.METADATA, [f"/metadata is not valid JSON ({exc.msg} at char {exc.pos})"]
+        ) from exc
     if not isinstance(meta, dict):
         raise RawEpisodeError(path, Check.METADATA, ["/metadata must be a JSON object"])
     missing = [k for k in META_REQUIRED if k not in meta]
@@ -149,7 +157,9 @@ def read_raw_episode(path: Path) -> RawEpisode:
         raise
     except (OSError, KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
         raise RawEpisodeError(
-            path, Check.READABLE, [f"not a readable HDF5 episode ({type(exc).__name__}: {exc}); re-copy it from the rig"]
+            path,
+            Check.READABLE,
+            [f"not a readable HDF5 episode ({type(exc).__name__}: {exc}); re-copy it from the rig"],
         ) from exc
     return RawEpisode(
         episode_id=eid,

@@ -40,8 +40,13 @@ def stage_totals(records: list[dict[str, Any]], extra: dict[str, dict[str, Any]]
 
 
 def build_report(
-    dataset: str, version: str, records: list[dict[str, Any]], splits: dict[str, str],
-    stages: dict[str, dict[str, Any]], notes: list[str], wall_seconds: float,
+    dataset: str,
+    version: str,
+    records: list[dict[str, Any]],
+    splits: dict[str, str],
+    stages: dict[str, dict[str, Any]],
+    notes: list[str],
+    wall_seconds: float,
 ) -> dict[str, Any]:
     """The whole report.json."""
     episodes = [episode_entry(r, splits.get(r.get("episode_id") or "")) for r in records]

@@ -211,9 +211,7 @@ def check_black_frames(raw: RawEpisode, spec: ModalitySpec, cfg: ValidationConfi
     return CheckOutcome(result, {"black_frames": summary})
 
 
-def check_ft_saturation(
-    raw: RawEpisode, cfg: ValidationConfig, ft_range: Sequence[float] | None
-) -> CheckOutcome:
+def check_ft_saturation(raw: RawEpisode, cfg: ValidationConfig, ft_range: Sequence[float] | None) -> CheckOutcome:
     """FT_SATURATION: fraction of force-torque samples with any axis at or beyond the sensor range.
 
     Args:
@@ -237,20 +235,24 @@ def check_ft_saturation(
     data = np.asarray(stream.data, dtype=np.float64).reshape(len(stream), -1)  # (N, 6) raw readings
     limit = np.asarray(ft_range, dtype=np.float64).reshape(-1)  # (6,)
     if data.shape[1] != limit.size:
-        detail = (f"{FT_STREAM} has {data.shape[1]} axes but the calibration's force_torque.range has "
-                  f"{limit.size}; fix the range in the calibration")
+        detail = (
+            f"{FT_STREAM} has {data.shape[1]} axes but the calibration's force_torque.range has "
+            f"{limit.size}; fix the range in the calibration"
+        )
         return CheckOutcome(result(False, None, detail), {"ft_saturation": None})
     saturated = np.abs(data) >= limit  # (N, 6); NaN compares False and is FINITE's business
     hit = saturated.any(axis=1)  # (N,)
     fraction = float(hit.mean())
     names = stream.attrs.get("names")
-    axes = list(names) if names is not None and len(names) == limit.size else (
-        list(_FT_AXES) if limit.size == len(_FT_AXES) else [str(i) for i in range(limit.size)])
+    axes = (
+        list(names)
+        if names is not None and len(names) == limit.size
+        else (list(_FT_AXES) if limit.size == len(_FT_AXES) else [str(i) for i in range(limit.size)])
+    )
     per_axis = {str(a): int(n) for a, n in zip(axes, saturated.sum(axis=0), strict=True)}
     metrics = {"ft_saturation": {"saturated": int(hit.sum()), "fraction": fraction, "per_axis": per_axis}}
     if fraction <= threshold:
-        return CheckOutcome(result(True, fraction, f"{int(hit.sum())} of {len(stream)} samples saturated"),
-                            metrics)
+        return CheckOutcome(result(True, fraction, f"{int(hit.sum())} of {len(stream)} samples saturated"), metrics)
     axes_text = ", ".join(f"{a}: {n}" for a, n in per_axis.items() if n)
     detail = (
         f"{FT_STREAM}: {int(hit.sum())} of {len(stream)} samples ({fraction:.2%}) at or beyond the sensor "
@@ -332,6 +334,4 @@ def validate(
     for outcome in outcomes:
         metrics.update(outcome.metrics)  # every check writes its own keys
     metrics["depth_completion"] = _completion_summary(completion)
-    return ValidationResult(
-        checks=tuple(o.result for o in outcomes), metrics=metrics, depth_completion=completion
-    )
+    return ValidationResult(checks=tuple(o.result for o in outcomes), metrics=metrics, depth_completion=completion)

@@ -165,8 +165,7 @@ def check_sample_count(timings: Mapping[str, StreamTiming], cfg: ValidationConfi
     value = max(drops.values()) if drops else None
     passed = not problems
     if passed:
-        detail = "no stream declares rate_hz" if value is None else (
-            f"worst drop {value:.1%} ({_worst(drops)})")
+        detail = "no stream declares rate_hz" if value is None else (f"worst drop {value:.1%} ({_worst(drops)})")
     else:
         detail = _join(problems)
     result = CheckResult(Check.SAMPLE_COUNT, passed, value, cfg.max_drop_fraction, Severity.REJECT, detail)
@@ -206,8 +205,7 @@ def check_monotonic(timings: Mapping[str, StreamTiming], cfg: ValidationConfig) 
     value = max(fractions.values()) if fractions else None
     passed = not problems
     if passed:
-        detail = "no stream has samples" if value is None else (
-            f"worst {value:.2%} backwards ({_worst(fractions)})")
+        detail = "no stream has samples" if value is None else (f"worst {value:.2%} backwards ({_worst(fractions)})")
     else:
         detail = _join(problems)
     limit = cfg.max_nonmonotonic_fraction
@@ -240,9 +238,7 @@ def common_span(timings: Mapping[str, StreamTiming], spec: ModalitySpec) -> tupl
     return start, end
 
 
-def check_timeline(
-    timings: Mapping[str, StreamTiming], spec: ModalitySpec, cfg: ValidationConfig
-) -> CheckOutcome:
+def check_timeline(timings: Mapping[str, StreamTiming], spec: ModalitySpec, cfg: ValidationConfig) -> CheckOutcome:
     """TIMELINE: the common span of the required streams lasts at least ``min_duration_s``."""
     names = _span_streams(timings, spec)
     span = common_span(timings, spec)
@@ -256,8 +252,9 @@ def check_timeline(
     metrics = {"timeline": {"start_ns": start, "end_ns": end, "duration_s": duration, "streams": names}}
     if duration >= cfg.min_duration_s:
         detail = f"{duration:.3g} s covered by {', '.join(names)}"
-        return CheckOutcome(CheckResult(Check.TIMELINE, True, duration, cfg.min_duration_s,
-                                        Severity.REJECT, detail), metrics)
+        return CheckOutcome(
+            CheckResult(Check.TIMELINE, True, duration, cfg.min_duration_s, Severity.REJECT, detail), metrics
+        )
     origin = min(int(timings[n].clean_ns[0]) for n in names)
     late = max(names, key=lambda n: int(timings[n].clean_ns[0]))
     early = min(names, key=lambda n: int(timings[n].clean_ns[-1]))
@@ -289,15 +286,14 @@ def nearest_distance_ns(at: np.ndarray, samples: np.ndarray) -> np.ndarray:
     return np.minimum(np.abs(at - before), np.abs(after - at))
 
 
-def check_discrepancy(
-    timings: Mapping[str, StreamTiming], spec: ModalitySpec, cfg: ValidationConfig
-) -> CheckOutcome:
+def check_discrepancy(timings: Mapping[str, StreamTiming], spec: ModalitySpec, cfg: ValidationConfig) -> CheckOutcome:
     """DISCREPANCY (contract 1.1): worst distance from an ``rgb_primary`` frame to another stream.
 
     For every ``rgb_primary`` frame inside the timeline, the distance to the nearest sample of each
     other present observation stream; the value is the maximum, in ms. Over the reject level the
     result is a failed REJECT, over the warning level a failed WARN (status unchanged).
     """
+
     def skip(detail: str) -> CheckOutcome:
         res = CheckResult(Check.DISCREPANCY, True, None, cfg.discrepancy_warn_ms, Severity.WARN, detail)
         return CheckOutcome(res, {"discrepancy_ms": {}})
@@ -329,8 +325,9 @@ def check_discrepancy(
         severity, limit, level = Severity.WARN, cfg.discrepancy_warn_ms, "warning level"
     else:
         detail = f"worst {fmt(value)} ms ({_worst(worst_ms)})"
-        return CheckOutcome(CheckResult(Check.DISCREPANCY, True, value, cfg.discrepancy_warn_ms,
-                                        Severity.WARN, detail), metrics)
+        return CheckOutcome(
+            CheckResult(Check.DISCREPANCY, True, value, cfg.discrepancy_warn_ms, Severity.WARN, detail), metrics
+        )
     problems = [
         f"{name}: nearest sample up to {fmt(ms)} ms from an {REFERENCE_STREAM} frame "
         f"({(worst_at[name] - span[0]) / NS_PER_S:.3g} s into the timeline, "
@@ -369,8 +366,11 @@ def check_longest_gap(timings: Mapping[str, StreamTiming], cfg: ValidationConfig
     value = max(gaps.values()) if gaps else None
     passed = not problems
     if passed:
-        detail = "no stream with rate_hz has two samples" if value is None else (
-            f"worst {fmt(value)} periods ({_worst(gaps)})")
+        detail = (
+            "no stream with rate_hz has two samples"
+            if value is None
+            else (f"worst {fmt(value)} periods ({_worst(gaps)})")
+        )
     else:
         detail = _join(problems)
     result = CheckResult(Check.LONGEST_GAP, passed, value, cfg.max_gap_periods, Severity.REJECT, detail)
@@ -387,8 +387,10 @@ def check_causality(timings: Mapping[str, StreamTiming], cfg: ValidationConfig) 
     """
     stats: dict[str, dict[str, float]] = {}
     problems: list[str] = []
-    fix = "the clock offset for {n} in the calibration looks wrong; fix its clock_offset_ns " \
-          "(host = device + offset) in a new calibration revision"
+    fix = (
+        "the clock offset for {n} in the calibration looks wrong; fix its clock_offset_ns "
+        "(host = device + offset) in a new calibration revision"
+    )
     for name, t in timings.items():
         if t.device_ns is None or t.host_ns.size == 0:
             continue
@@ -396,23 +398,27 @@ def check_causality(timings: Mapping[str, StreamTiming], cfg: ValidationConfig) 
         lo, hi = float(latency_ms.min()), float(latency_ms.max())
         stats[name] = {"min": lo, "mean": float(latency_ms.mean()), "max": hi}
         if lo < 0:
-            problems.append(f"{name}: mapped device time is up to {fmt(-lo)} ms later than host receive "
-                            f"(negative latency): {fix.format(n=name)}")
+            problems.append(
+                f"{name}: mapped device time is up to {fmt(-lo)} ms later than host receive "
+                f"(negative latency): {fix.format(n=name)}"
+            )
         if hi > cfg.max_latency_ms:
-            problems.append(f"{name}: latency up to {fmt(hi)} ms, over {fmt(cfg.max_latency_ms)} ms: "
-                            f"{fix.format(n=name)}")
+            problems.append(
+                f"{name}: latency up to {fmt(hi)} ms, over {fmt(cfg.max_latency_ms)} ms: {fix.format(n=name)}"
+            )
     metrics = {"latency_ms": stats}
     if not stats:
-        res = CheckResult(Check.CAUSALITY, True, None, cfg.max_latency_ms, Severity.FLAG,
-                          "no stream has device timestamps")
+        res = CheckResult(
+            Check.CAUSALITY, True, None, cfg.max_latency_ms, Severity.FLAG, "no stream has device timestamps"
+        )
         return CheckOutcome(res, metrics)
     lowest = min(s["min"] for s in stats.values())
     value = lowest if lowest < 0 else max(s["max"] for s in stats.values())
     comparison = "< 0 (device time after host receive)" if value < 0 else None
     if not problems:
         detail = f"latency {fmt(lowest)} to {fmt(value)} ms"
-        return CheckOutcome(CheckResult(Check.CAUSALITY, True, value, cfg.max_latency_ms,
-                                        Severity.FLAG, detail), metrics)
-    res = CheckResult(Check.CAUSALITY, False, value, cfg.max_latency_ms, Severity.FLAG, _join(problems),
-                      comparison)
+        return CheckOutcome(
+            CheckResult(Check.CAUSALITY, True, value, cfg.max_latency_ms, Severity.FLAG, detail), metrics
+        )
+    res = CheckResult(Check.CAUSALITY, False, value, cfg.max_latency_ms, Severity.FLAG, _join(problems), comparison)
     return CheckOutcome(res, metrics)

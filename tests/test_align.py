@@ -63,9 +63,7 @@ def episode(*streams: Stream) -> RawEpisode:
 def run(*streams: Stream, required=("a",), offsets=None, control_hz=10, periods=2.0, **kw):
     """Align with the defaults most tests share: 10 Hz, stream 'a' required, limit 2 periods."""
     raw = episode(*streams)
-    return align(
-        raw, offsets or {}, control_hz=control_hz, required=required, max_staleness_periods=periods, **kw
-    )
+    return align(raw, offsets or {}, control_hz=control_hz, required=required, max_staleness_periods=periods, **kw)
 
 
 def col(*values: float) -> np.ndarray:
@@ -309,9 +307,7 @@ def test_depth_scaled_to_float32_metres_with_calibration_override_and_images_kep
     assert from_attr["depth_primary"].data.dtype == np.float32
     assert from_attr["depth_raw"].data.dtype == np.uint16
 
-    calibrated = run(
-        a, depth, raw_depth, rgb, depth_scales={"depth_primary": 0.002, "depth_raw": 0.5}
-    ).observations
+    calibrated = run(a, depth, raw_depth, rgb, depth_scales={"depth_primary": 0.002, "depth_raw": 0.5}).observations
     np.testing.assert_array_equal(
         calibrated["depth_primary"].data, np.array([[[0, 0]], [[0, 2.0]], [[0.5, 8.0]]], np.float32)
     )
@@ -355,9 +351,7 @@ def test_force_torque_zero_offset_and_window_stats():
     np.testing.assert_array_equal(out.native["force_torque"].data, compensated)
     np.testing.assert_array_equal(out.native["force_torque"].timestamps_ns, ms(0, 40, 90, 100, 150, 200))
     # Windows (t - 100 ms, t]: {0}, {40, 90, 100}, {150, 200}.
-    np.testing.assert_array_equal(
-        out.ft_window_mean, [[3, 4, 0, 0, 0, 0], [2, 2, 1, 1, 0, 2], [0.5, -1.5, 0, 0, 0, 2]]
-    )
+    np.testing.assert_array_equal(out.ft_window_mean, [[3, 4, 0, 0, 0, 0], [2, 2, 1, 1, 0, 2], [0.5, -1.5, 0, 0, 0, 2]])
     np.testing.assert_array_equal(out.ft_window_max_norm, [5.0, 10.0, 3.0])
     np.testing.assert_array_equal(readings, compensated + offset)  # input untouched
 
@@ -391,8 +385,7 @@ def test_error_empty_common_span_names_the_streams():
     with pytest.raises(AlignError) as err:
         run(stream("a", ms(0, 100)), stream("b", ms(300, 400)), required=("a", "b"))
     assert str(err.value) == (
-        "episode 'ep1': required streams share no time span: 'a' ends at 100000000 ns "
-        "before 'b' starts at 300000000 ns"
+        "episode 'ep1': required streams share no time span: 'a' ends at 100000000 ns before 'b' starts at 300000000 ns"
     )
 
 

@@ -15,6 +15,7 @@ from tasks.modality_spec import ModalitySpec, load_modality_spec
 from tasks.timebase import period_ns
 from tasks.validate import (
     CheckResult,
+    StreamTiming,
     ValidationResult,
     check_black_frames,
     check_causality,
@@ -50,31 +51,35 @@ def grid(rate_hz: float, duration_s: float = 2.0, start_ns: int = T0) -> np.ndar
 
 
 def vector(name: str, rate_hz: float, width: int, kind: StreamKind = StreamKind.OBSERVATION) -> Stream:
-    """A float64 (N, width) stream filled with 0.1."""
+    """Make a float64 (N, width) stream filled with 0.1."""
     ts = grid(rate_hz)
     return Stream(name, kind, np.full((ts.size, width), 0.1), ts, attrs={"rate_hz": rate_hz})
 
 
 def image(name: str, fill: int = 128) -> Stream:
-    """A uint8 (N, 8, 8, 3) mid-grey camera at 30 Hz."""
+    """Make a uint8 (N, 8, 8, 3) mid-grey camera at 30 Hz."""
     ts = grid(30)
-    return Stream(name, StreamKind.OBSERVATION, np.full((ts.size, 8, 8, 3), fill, np.uint8), ts,
-                  attrs={"rate_hz": 30})
+    return Stream(name, StreamKind.OBSERVATION, np.full((ts.size, 8, 8, 3), fill, np.uint8), ts, attrs={"rate_hz": 30})
 
 
 def make_episode(**replace: Stream | None) -> RawEpisode:
-    """A clean 2 s episode with every default stream; keyword args replace (or, with None, drop) one."""
+    """Make a clean 2 s episode of every default stream; keywords replace (or, with None, drop) one."""
     rgb = image("rgb_primary")
     # rgb_primary carries device stamps on the ideal grid; the host receives each frame 5 ms later.
-    rgb = dataclasses.replace(rgb, timestamps_ns=rgb.timestamps_ns + RGB_LATENCY_NS,
-                              device_timestamps_ns=rgb.timestamps_ns.copy())
+    rgb = dataclasses.replace(
+        rgb, timestamps_ns=rgb.timestamps_ns + RGB_LATENCY_NS, device_timestamps_ns=rgb.timestamps_ns.copy()
+    )
     depth_ts = grid(30)
     observations = {
         "rgb_primary": rgb,
         "rgb_wrist": image("rgb_wrist"),
-        "depth_primary": Stream("depth_primary", StreamKind.OBSERVATION,
-                                np.full((depth_ts.size, 8, 8), 1000, np.uint16), depth_ts,
-                                attrs={"rate_hz": 30, "depth_scale": 0.001}),
+        "depth_primary": Stream(
+            "depth_primary",
+            StreamKind.OBSERVATION,
+            np.full((depth_ts.size, 8, 8), 1000, np.uint16),
+            depth_ts,
+            attrs={"rate_hz": 30, "depth_scale": 0.001},
+        ),
         "joint_positions": vector("joint_positions", 100, 7),
         "joint_velocities": vector("joint_velocities", 100, 7),
         "gripper_width": vector("gripper_width", 100, 1),
@@ -90,12 +95,11 @@ def make_episode(**replace: Stream | None) -> RawEpisode:
             del target[name]
         else:
             target[name] = stream
-    return RawEpisode("ep-0001", "synthetic", {"episode_id": "ep-0001"}, "pick up the cup",
-                      observations, actions)
+    return RawEpisode("ep-0001", "synthetic", {"episode_id": "ep-0001"}, "pick up the cup", observations, actions)
 
 
 def stream_of(name: str) -> Stream:
-    """A default stream of the clean episode, to modify."""
+    """Return a default stream of the clean episode, to modify."""
     ep = make_episode()
     stream = ep.stream(name)
     assert stream is not None
@@ -103,14 +107,15 @@ def stream_of(name: str) -> Stream:
 
 
 def take(stream: Stream, idx: np.ndarray) -> Stream:
-    """The stream with samples ``idx`` (any order, repeats allowed) in that arrival order."""
+    """Keep samples ``idx`` (any order, repeats allowed), arriving in that order."""
     dev = None if stream.device_timestamps_ns is None else stream.device_timestamps_ns[idx]
-    return dataclasses.replace(stream, data=stream.data[idx], timestamps_ns=stream.timestamps_ns[idx],
-                               device_timestamps_ns=dev)
+    return dataclasses.replace(
+        stream, data=stream.data[idx], timestamps_ns=stream.timestamps_ns[idx], device_timestamps_ns=dev
+    )
 
 
 def without(stream: Stream, drop: np.ndarray | range | list[int]) -> Stream:
-    """The stream with the samples at ``drop`` removed."""
+    """Remove the samples at ``drop``."""
     keep = np.setdiff1d(np.arange(len(stream)), np.asarray(list(drop), dtype=np.int64))
     return take(stream, keep)
 
@@ -120,8 +125,8 @@ def run(ep: RawEpisode, offsets: dict[str, int] | None = None) -> ValidationResu
     return validate(ep, SPEC, CFG, offsets or {}, ft_range=FT_RANGE)
 
 
-def timings(ep: RawEpisode, offsets: dict[str, int] | None = None):  # noqa: ANN201 - test helper
-    """Timing inputs of the timing checks."""
+def timings(ep: RawEpisode, offsets: dict[str, int] | None = None) -> dict[str, StreamTiming]:
+    """Compute the inputs of the timing checks."""
     return stream_timings(ep, offsets or {})
 
 
@@ -129,12 +134,20 @@ def timings(ep: RawEpisode, offsets: dict[str, int] | None = None):  # noqa: ANN
 
 
 def test_clean_episode_is_ok_with_every_check_passed():
+    """A clean episode passes every check with the exact values its grids imply."""
     result = run(make_episode())
     assert result.status is Status.OK
     assert result.reasons() == []
     assert [c.name for c in result.checks] == [
-        Check.REQUIRED_MODALITIES, Check.FINITE, Check.BLACK_FRAMES, Check.FT_SATURATION,
-        Check.SAMPLE_COUNT, Check.MONOTONIC, Check.DISCREPANCY, Check.LONGEST_GAP, Check.CAUSALITY,
+        Check.REQUIRED_MODALITIES,
+        Check.FINITE,
+        Check.BLACK_FRAMES,
+        Check.FT_SATURATION,
+        Check.SAMPLE_COUNT,
+        Check.MONOTONIC,
+        Check.DISCREPANCY,
+        Check.LONGEST_GAP,
+        Check.CAUSALITY,
         Check.TIMELINE,
     ]
     assert all(c.passed for c in result.checks)
@@ -153,6 +166,7 @@ def test_clean_episode_is_ok_with_every_check_passed():
 
 
 def test_result_is_json_able_in_the_report_shape():
+    """Checks serialise in the report.json shape and metrics are plain JSON."""
     result = run(make_episode())
     entry = result.get(Check.FINITE).to_json()
     assert set(entry) == {"passed", "value", "threshold", "detail", "severity"}
@@ -160,22 +174,34 @@ def test_result_is_json_able_in_the_report_shape():
     text = json.dumps({"checks": result.checks_json(), "metrics": result.metrics})
     back = json.loads(text)
     assert list(back["checks"]) == [
-        "required_modalities", "finite_values", "black_frames", "ft_saturation", "sample_count",
-        "timestamps_monotonic", "cross_modal_discrepancy", "longest_gap", "causality", "timeline",
+        "required_modalities",
+        "finite_values",
+        "black_frames",
+        "ft_saturation",
+        "sample_count",
+        "timestamps_monotonic",
+        "cross_modal_discrepancy",
+        "longest_gap",
+        "causality",
+        "timeline",
     ]
     assert back["metrics"]["sample_counts"]["force_torque"] == 2000
     assert back["metrics"]["latency_ms"]["rgb_primary"] == {"min": 5.0, "mean": 5.0, "max": 5.0}
 
 
 def test_every_check_runs_and_collects_even_when_several_fail():
+    """One failing check never stops the others; each failure gives one reason line."""
     jp = stream_of("joint_positions")
     jp_data = jp.data.copy()
     jp_data[3, 0] = np.nan
     rgb = stream_of("rgb_primary")
     rgb_data = rgb.data.copy()
     rgb_data[:10] = 0
-    ep = make_episode(gripper_width=None, joint_positions=dataclasses.replace(jp, data=jp_data),
-                      rgb_primary=dataclasses.replace(rgb, data=rgb_data))
+    ep = make_episode(
+        gripper_width=None,
+        joint_positions=dataclasses.replace(jp, data=jp_data),
+        rgb_primary=dataclasses.replace(rgb, data=rgb_data),
+    )
     result = run(ep)
     assert len({c.name for c in result.checks}) == len(result.checks) == 10
     failed = {c.name for c in result.checks if not c.passed}
@@ -185,6 +211,7 @@ def test_every_check_runs_and_collects_even_when_several_fail():
 
 
 def test_episode_without_any_stream_is_rejected_not_crashed():
+    """An episode with no streams at all is rejected, not an exception."""
     ep = RawEpisode("ep-empty", "synthetic", {}, "", {}, {})
     result = run(ep)
     assert result.status is Status.REJECTED
@@ -211,6 +238,7 @@ def _res(name: Check, severity: Severity, passed: bool = False) -> CheckResult:
     ],
 )
 def test_status_precedence_reject_beats_flag_beats_warn(failed, status):
+    """Status is the most severe failed check; a failed WARN leaves the episode ok."""
     names = [Check.FINITE, Check.CAUSALITY, Check.DISCREPANCY]
     checks = [_res(n, s) for n, s in zip(names, failed, strict=False)]
     checks.append(_res(Check.TIMELINE, Severity.REJECT, passed=True))  # a passed REJECT changes nothing
@@ -220,6 +248,7 @@ def test_status_precedence_reject_beats_flag_beats_warn(failed, status):
 
 
 def test_reject_beats_flag_in_a_real_episode():
+    """A wrong clock offset (flag) next to an inf (reject) rejects."""
     # Wrong rgb_primary offset (flag) together with a NaN (reject).
     jp = stream_of("joint_positions")
     data = jp.data.copy()
@@ -233,11 +262,13 @@ def test_reject_beats_flag_in_a_real_episode():
 
 
 def test_required_passes_when_all_present():
+    """All required streams present: passes with value 0."""
     res = check_required(make_episode(), SPEC).result
     assert (res.passed, res.value, res.threshold, res.severity) == (True, 0, 0, Severity.REJECT)
 
 
 def test_required_names_every_missing_stream_and_what_to_do():
+    """Both an absent and an empty required stream are named, with the fix."""
     empty = take(stream_of("joint_positions"), np.arange(0))
     res = check_required(make_episode(gripper_width=None, joint_positions=empty), SPEC).result
     assert not res.passed
@@ -250,6 +281,7 @@ def test_required_names_every_missing_stream_and_what_to_do():
 
 
 def test_optional_stream_missing_is_fine():
+    """Optional streams may be absent."""
     assert check_required(make_episode(rgb_wrist=None, force_torque=None), SPEC).result.passed
 
 
@@ -265,13 +297,17 @@ def _with_values(name: str, cells: list[tuple[int, int]], value: float) -> Strea
 
 
 def test_finite_passes_clean():
+    """No NaN/inf: passes with value 0."""
     res = check_finite(make_episode(), CFG).result
     assert (res.passed, res.value, res.threshold) == (True, 0, 0)
 
 
 def test_finite_names_both_streams_with_nan_and_inf():
-    ep = make_episode(joint_positions=_with_values("joint_positions", [(1, 0), (2, 3), (50, 6)], np.nan),
-                      gripper_cmd=_with_values("gripper_cmd", [(7, 0)], -np.inf))
+    """NaN in an observation and inf in an action are both reported."""
+    ep = make_episode(
+        joint_positions=_with_values("joint_positions", [(1, 0), (2, 3), (50, 6)], np.nan),
+        gripper_cmd=_with_values("gripper_cmd", [(7, 0)], -np.inf),
+    )
     outcome = check_finite(ep, CFG)
     res = outcome.result
     assert not res.passed
@@ -282,13 +318,17 @@ def test_finite_names_both_streams_with_nan_and_inf():
 
 
 def test_finite_allowance_is_per_stream():
-    ep = make_episode(joint_positions=_with_values("joint_positions", [(1, 0), (2, 3)], np.nan),
-                      gripper_width=_with_values("gripper_width", [(1, 0), (2, 0)], np.nan))
+    """``max_nonfinite`` is an allowance per stream, not per episode."""
+    ep = make_episode(
+        joint_positions=_with_values("joint_positions", [(1, 0), (2, 3)], np.nan),
+        gripper_width=_with_values("gripper_width", [(1, 0), (2, 0)], np.nan),
+    )
     assert check_finite(ep, ValidationConfig(max_nonfinite=2)).result.passed
     assert not check_finite(ep, ValidationConfig(max_nonfinite=1)).result.passed
 
 
 def test_action_named_like_an_observation_keeps_its_own_label():
+    """An action sharing an observation's name is reported as ``actions/<name>``."""
     clash = dataclasses.replace(_with_values("gripper_width", [(0, 0)], np.nan), kind=StreamKind.ACTION)
     ep = dataclasses.replace(make_episode(), actions={"gripper_width": clash})
     res = check_finite(ep, CFG).result
@@ -307,18 +347,23 @@ def _blacken(name: str, frames: range, fill: int = 0) -> Stream:
 
 
 def test_black_frames_clean_passes():
+    """No black frame: passes with value 0."""
     res = check_black_frames(make_episode(), SPEC, CFG).result
     assert (res.passed, res.value, res.threshold) == (True, 0, 3)
 
 
 def test_black_run_at_the_limit_passes():
-    res = check_black_frames(make_episode(rgb_primary=_blacken("rgb_primary", range(10, 13))), SPEC, CFG).result
+    """A run of exactly ``max_black_run`` black frames passes."""
+    ep = make_episode(rgb_primary=_blacken("rgb_primary", range(10, 13)))
+    res = check_black_frames(ep, SPEC, CFG).result
     assert (res.passed, res.value) == (True, 3)
 
 
 def test_black_runs_in_two_cameras_both_reported():
-    ep = make_episode(rgb_primary=_blacken("rgb_primary", range(10, 15)),
-                      rgb_wrist=_blacken("rgb_wrist", range(30, 34), fill=4))  # mean == 4 counts as black
+    """Black runs in both cameras are named; the reason line is pinned."""
+    ep = make_episode(
+        rgb_primary=_blacken("rgb_primary", range(10, 15)), rgb_wrist=_blacken("rgb_wrist", range(30, 34), fill=4)
+    )  # mean == 4 counts as black
     outcome = check_black_frames(ep, SPEC, CFG)
     res = outcome.result
     assert not res.passed
@@ -333,6 +378,7 @@ def test_black_runs_in_two_cameras_both_reported():
 
 
 def test_scattered_black_frames_are_not_a_run():
+    """Isolated black frames are counted but are no run."""
     res = check_black_frames(make_episode(rgb_primary=_blacken("rgb_primary", range(0, 40, 2))), SPEC, CFG)
     assert (res.result.passed, res.result.value) == (True, 1)
     assert res.metrics["black_frames"]["rgb_primary"]["black"] == 20
@@ -342,30 +388,38 @@ def test_scattered_black_frames_are_not_a_run():
 
 
 def test_ft_clean_passes():
+    """Readings inside the range: passes with value 0."""
     res = check_ft_saturation(make_episode(), CFG, FT_RANGE).result
     assert (res.passed, res.value, res.threshold) == (True, 0.0, 0.005)
 
 
 def test_ft_saturation_fraction_and_axes():
+    """Saturated fraction counts samples with any axis at or beyond the range."""
     ft = stream_of("force_torque")
     data = ft.data.copy()
     data[100:120, 2] = 100.0  # exactly at the range counts as saturated
     data[500:505, 3] = -10.5
-    res = check_ft_saturation(make_episode(force_torque=dataclasses.replace(ft, data=data)), CFG, FT_RANGE).result
+    ep = make_episode(force_torque=dataclasses.replace(ft, data=data))
+    res = check_ft_saturation(ep, CFG, FT_RANGE).result
     assert not res.passed
     assert (res.value, res.threshold) == (0.0125, 0.005)
-    assert "force_torque: 25 of 2000 samples (1.25%) at or beyond the sensor range (fz: 20, tx: 5)" in res.detail
+    assert res.detail.startswith(
+        "force_torque: 25 of 2000 samples (1.25%) at or beyond the sensor range (fz: 20, tx: 5); "
+    )
 
 
 def test_ft_saturation_at_the_allowed_fraction_passes():
+    """Exactly the allowed fraction passes."""
     ft = stream_of("force_torque")
     data = ft.data.copy()
     data[0:10, 0] = 150.0
-    res = check_ft_saturation(make_episode(force_torque=dataclasses.replace(ft, data=data)), CFG, FT_RANGE).result
+    ep = make_episode(force_torque=dataclasses.replace(ft, data=data))
+    res = check_ft_saturation(ep, CFG, FT_RANGE).result
     assert (res.passed, res.value) == (True, 0.005)
 
 
 def test_ft_skipped_without_stream_or_range():
+    """Without a force-torque stream or a calibrated range the check is skipped."""
     absent = check_ft_saturation(make_episode(force_torque=None), CFG, FT_RANGE).result
     assert (absent.passed, absent.value, absent.detail) == (True, None, "no force_torque stream")
     no_range = check_ft_saturation(make_episode(), CFG, None).result
@@ -376,24 +430,31 @@ def test_ft_skipped_without_stream_or_range():
 
 
 def test_sample_count_clean_passes():
+    """Full streams: drop fraction 0."""
     res = check_sample_count(timings(make_episode()), CFG).result
     assert (res.passed, res.value, res.threshold) == (True, 0.0, 0.2)
 
 
 def test_sample_count_half_missing_fails():
+    """Half the interior samples missing: drop 0.5 fails."""
     ep = make_episode(joint_positions=without(stream_of("joint_positions"), range(50, 150)))
     outcome = check_sample_count(timings(ep), CFG)
     assert not outcome.result.passed
     assert (outcome.result.value, outcome.result.threshold) == (0.5, 0.2)
     assert outcome.result.detail.startswith(
-        "joint_positions: 100 samples where 200 were expected at 100 Hz over 1.99 s (drop 50.0%)")
+        "joint_positions: 100 samples where 200 were expected at 100 Hz over 1.99 s (drop 50.0%)"
+    )
     assert outcome.metrics["expected_samples"]["joint_positions"] == 200.0
 
 
-def test_sample_count_ignores_duplicates():
+def test_sample_count_counts_unique_samples():
+    """Sending every sample twice neither over-fills a stream nor hides the samples it lost."""
     jp = stream_of("joint_positions")
-    ep = make_episode(joint_positions=take(jp, np.repeat(np.arange(len(jp)), 2)))
-    assert check_sample_count(timings(ep), CFG).result.value == 0.0
+    twice = make_episode(joint_positions=take(jp, np.repeat(np.arange(len(jp)), 2)))
+    assert check_sample_count(timings(twice), CFG).result.value == 0.0
+    kept = np.setdiff1d(np.arange(len(jp)), np.arange(50, 150))  # (100,)
+    lossy = make_episode(joint_positions=take(jp, np.repeat(kept, 2)))
+    assert check_sample_count(timings(lossy), CFG).result.value == 0.5
 
 
 # ---------------------------------------------------------------------------------------------- monotonic
@@ -407,6 +468,7 @@ def _swap_pairs(stream: Stream, firsts: list[int]) -> Stream:
 
 
 def test_duplicates_alone_do_not_fail_monotonic():
+    """Exact duplicates, adjacent or re-sent late, are counted but never fail."""
     jp = stream_of("joint_positions")
     idx = np.concatenate([np.arange(0, 21), [5], np.arange(21, 200)])  # a re-sent sample arrives late
     idx = np.insert(idx, 11, [10, 10, 10, 10])  # and one is sent five times in a row
@@ -416,8 +478,11 @@ def test_duplicates_alone_do_not_fail_monotonic():
 
 
 def test_backwards_steps_fail_and_name_every_stream():
-    ep = make_episode(gripper_width=_swap_pairs(stream_of("gripper_width"), [10, 30, 50, 70, 90]),
-                      joint_velocities=_swap_pairs(stream_of("joint_velocities"), [5, 15, 25]))
+    """Backwards steps over the limit fail, every such stream named."""
+    ep = make_episode(
+        gripper_width=_swap_pairs(stream_of("gripper_width"), [10, 30, 50, 70, 90]),
+        joint_velocities=_swap_pairs(stream_of("joint_velocities"), [5, 15, 25]),
+    )
     outcome = check_monotonic(timings(ep), CFG)
     res = outcome.result
     assert not res.passed
@@ -429,6 +494,7 @@ def test_backwards_steps_fail_and_name_every_stream():
 
 
 def test_one_backwards_step_is_within_the_limit():
+    """One backwards step in 199 is within the 1% limit."""
     ep = make_episode(gripper_width=_swap_pairs(stream_of("gripper_width"), [10]))
     res = check_monotonic(timings(ep), CFG).result
     assert (res.passed, res.value) == (True, pytest.approx(1 / 199))
@@ -452,17 +518,20 @@ def _late(name: str, delay_ms: int) -> Stream:
     ],
 )
 def test_discrepancy_warn_and_reject_levels(delay_ms, passed, severity, threshold, status):
+    """Over 20 ms warns (status unchanged), over 50 ms rejects; the levels themselves do not."""
     # An optional stream starting late leaves the first rgb_primary frame delay_ms from its nearest sample.
     ep = make_episode(joint_velocities=_late("joint_velocities", delay_ms))
     result = run(ep)
     res = result.get(Check.DISCREPANCY)
-    assert (res.passed, res.value, res.severity, res.threshold) == (passed, float(delay_ms), severity, threshold)
+    assert (res.passed, res.value) == (passed, float(delay_ms))
+    assert (res.severity, res.threshold) == (severity, threshold)
     assert result.metrics["discrepancy_ms"]["joint_velocities"] == float(delay_ms)
     assert result.status is status
     assert [c.name for c in result.checks if not c.passed] == ([] if passed else [Check.DISCREPANCY])
 
 
 def test_discrepancy_warning_message():
+    """The warning names the stream, where, and what to check."""
     res = check_discrepancy(timings(make_episode(joint_velocities=_late("joint_velocities", 30))), SPEC, CFG)
     assert res.result.reason() == (
         "cross_modal_discrepancy: value 30 > threshold 20: joint_velocities: nearest sample up to 30 ms from "
@@ -473,6 +542,7 @@ def test_discrepancy_warning_message():
 
 
 def test_late_required_stream_trims_the_timeline_instead_of_failing():
+    """A required stream starting late shortens the timeline instead of failing."""
     result = run(make_episode(joint_positions=_late("joint_positions", 500)))
     assert result.status is Status.OK
     assert result.get(Check.DISCREPANCY).value == pytest.approx(10 / 3, abs=1e-3)
@@ -480,10 +550,12 @@ def test_late_required_stream_trims_the_timeline_instead_of_failing():
 
 
 def test_clock_offsets_are_applied_before_discrepancy_and_causality():
+    """Device stamps are mapped with the calibration offset before measuring."""
     wrist = stream_of("rgb_wrist")
     # Its sensor clock runs 500 ms behind host time; the calibration's offset says so.
-    wrist = dataclasses.replace(wrist, timestamps_ns=wrist.timestamps_ns + 2 * MS,
-                                device_timestamps_ns=wrist.timestamps_ns - 500 * MS)
+    wrist = dataclasses.replace(
+        wrist, timestamps_ns=wrist.timestamps_ns + 2 * MS, device_timestamps_ns=wrist.timestamps_ns - 500 * MS
+    )
     ep = make_episode(rgb_wrist=wrist)
     good = run(ep, {"rgb_wrist": 500 * MS})
     assert good.status is Status.OK
@@ -495,6 +567,7 @@ def test_clock_offsets_are_applied_before_discrepancy_and_causality():
 
 
 def test_discrepancy_without_rgb_primary_is_skipped():
+    """Without the reference camera there is nothing to measure."""
     res = check_discrepancy(timings(make_episode(rgb_primary=None)), SPEC, CFG).result
     assert (res.passed, res.value) == (True, None)
 
@@ -503,12 +576,14 @@ def test_discrepancy_without_rgb_primary_is_skipped():
 
 
 def test_gap_clean_is_one_period():
+    """Ideal grids: longest gap is exactly one period."""
     res = check_longest_gap(timings(make_episode()), CFG).result
     assert (res.passed, res.value, res.threshold) == (True, 1.0, 4.0)
 
 
 @pytest.mark.parametrize(("dropped", "gap"), [([10], 2.0), ([10, 11], 3.0)])
 def test_one_or_two_dropped_frames_pass(dropped, gap):
+    """One or two dropped frames (2-3 periods) are normal and pass."""
     ep = make_episode(rgb_primary=without(stream_of("rgb_primary"), dropped))
     result = run(ep)
     assert result.get(Check.LONGEST_GAP).passed
@@ -517,8 +592,11 @@ def test_one_or_two_dropped_frames_pass(dropped, gap):
 
 
 def test_ten_period_hole_fails_and_every_stalled_stream_is_named():
-    ep = make_episode(joint_positions=without(stream_of("joint_positions"), range(100, 109)),
-                      gripper_width=without(stream_of("gripper_width"), range(20, 39)))
+    """A 10-period hole fails, and every stalled stream is named."""
+    ep = make_episode(
+        joint_positions=without(stream_of("joint_positions"), range(100, 109)),
+        gripper_width=without(stream_of("gripper_width"), range(20, 39)),
+    )
     result = run(ep)
     res = result.get(Check.LONGEST_GAP)
     assert not res.passed
@@ -533,39 +611,47 @@ def test_ten_period_hole_fails_and_every_stalled_stream_is_named():
 
 
 def test_causality_clean_passes():
+    """5 ms latency passes."""
     res = check_causality(timings(make_episode()), CFG).result
     assert (res.passed, res.value, res.threshold, res.severity) == (True, 5.0, 100.0, Severity.FLAG)
 
 
 def test_zero_latency_is_allowed():
+    """Mapped time equal to host receive (latency 0) passes."""
     res = check_causality(timings(make_episode(), {"rgb_primary": RGB_LATENCY_NS}), CFG).result
     assert (res.passed, res.value) == (True, 0.0)
 
 
 def test_negative_latency_flags_with_the_fix():
+    """A mapped device time after host receive flags; the reason line is pinned."""
     result = run(make_episode(), {"rgb_primary": 10 * MS})
     res = result.get(Check.CAUSALITY)
     assert not res.passed
     assert (res.value, res.threshold) == (-5.0, 100.0)
     assert res.reason() == (
-        "causality: value -5 < 0 (device time after host receive): rgb_primary: mapped device time is up to "
-        "5 ms later than host receive (negative latency): the clock offset for rgb_primary in the calibration "
-        "looks wrong; fix its clock_offset_ns (host = device + offset) in a new calibration revision"
+        "causality: value -5 < 0 (device time after host receive): rgb_primary: mapped device time is up "
+        "to 5 ms later than host receive (negative latency): the clock offset for rgb_primary in the "
+        "calibration looks wrong; fix its clock_offset_ns (host = device + offset) in a new calibration "
+        "revision"
     )
     assert result.status is Status.FLAGGED
 
 
 def test_latency_over_the_limit_flags():
+    """Latency over ``max_latency_ms`` flags."""
     result = run(make_episode(), {"rgb_primary": -200 * MS})
     res = result.get(Check.CAUSALITY)
     assert not res.passed
     assert (res.value, res.threshold) == (205.0, 100.0)
-    assert res.detail.startswith("rgb_primary: latency up to 205 ms, over 100 ms: the clock offset for "
-                                 "rgb_primary in the calibration looks wrong")
+    assert res.detail.startswith(
+        "rgb_primary: latency up to 205 ms, over 100 ms: the clock offset for "
+        "rgb_primary in the calibration looks wrong"
+    )
     assert result.status is Status.FLAGGED
 
 
 def test_causality_skipped_without_device_stamps():
+    """Streams without device stamps have no latency to check."""
     rgb = dataclasses.replace(stream_of("rgb_primary"), device_timestamps_ns=None)
     res = check_causality(timings(make_episode(rgb_primary=rgb)), CFG).result
     assert (res.passed, res.value, res.detail) == (True, None, "no stream has device timestamps")
@@ -575,19 +661,21 @@ def test_causality_skipped_without_device_stamps():
 
 
 def test_timeline_clean_passes():
+    """The clean timeline ends at the last rgb_primary frame."""
     res = check_timeline(timings(make_episode()), SPEC, CFG).result
     assert res.passed and res.threshold == 1.0
     assert res.value == pytest.approx(1.966666647)
 
 
 def test_short_overlap_fails_and_names_the_stream_that_stops_early():
+    """Required streams overlapping < 1 s reject, naming the stream that stops early."""
     gripper = stream_of("gripper_width")
-    result = run(make_episode(gripper_width=take(gripper, np.arange(50))))
+    result = run(make_episode(gripper_width=take(gripper, np.arange(80))))
     res = result.get(Check.TIMELINE)
     assert not res.passed
-    assert (res.value, res.threshold) == (pytest.approx(0.49), 1.0)
-    assert "gripper_width ends first at 0.49 s" in res.detail
-    assert res.reason().startswith("timeline: value 0.49 < threshold 1: the required streams overlap for only")
+    assert (res.value, res.threshold) == (pytest.approx(0.79), 1.0)
+    assert "gripper_width ends first at 0.79 s" in res.detail
+    assert res.reason().startswith("timeline: value 0.79 < threshold 1: the required streams overlap for only 0.79 s")
     assert [c.name for c in result.checks if not c.passed] == [Check.TIMELINE]
 
 
@@ -595,6 +683,7 @@ def test_short_overlap_fails_and_names_the_stream_that_stops_early():
 
 
 def test_depth_completion_per_frame_and_summary():
+    """Depth completion is per frame in arrival order, summarised in metrics."""
     depth = stream_of("depth_primary")
     data = depth.data.copy()
     data[7, :4] = 0  # half the frame has no return
@@ -606,3 +695,10 @@ def test_depth_completion_per_frame_and_summary():
     summary = result.metrics["depth_completion"]["depth_primary"]
     assert summary == {"frames": 60, "mean": pytest.approx(58.5 / 60), "min": 0.0}
     assert set(depth_completion(make_episode(depth_primary=None), SPEC)) == set()
+
+
+def test_timeline_of_exactly_the_minimum_passes():
+    """A common span of exactly ``min_duration_s`` is long enough."""
+    gripper = stream_of("gripper_width")
+    res = check_timeline(timings(make_episode(gripper_width=take(gripper, np.arange(101)))), SPEC, CFG).result
+    assert (res.passed, res.value) == (True, 1.0)

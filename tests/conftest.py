@@ -1,0 +1,37 @@
+"""Shared fixtures: offline quiet Prefect in a temporary home, simulated datasets, small episodes."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+_PREFECT_HOME = Path(tempfile.mkdtemp(prefix="databuild-prefect-home-"))
+os.environ["PREFECT_HOME"] = str(_PREFECT_HOME)
+os.environ.pop("PREFECT_API_URL", None)
+from flows.prefect_env import configure  # noqa: E402
+
+configure()
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "reference-rig-sample"
+if not REFERENCE.is_dir():  # CI lays shared/ beside the clone
+    REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "reference-rig-sample"
+
+
+@pytest.fixture(scope="session")
+def prefect_harness():
+    """One real local Prefect (ephemeral SQLite server on 127.0.0.1) for every flow test."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+@pytest.fixture(scope="session")
+def reference_rig() -> Path:
+    """The independent rig's two raw episodes (read-only)."""
+    if not REFERENCE.is_dir():
+        pytest.skip(f"reference rig sample not found at {REFERENCE}")
+    return REFERENCE

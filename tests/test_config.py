@@ -1,0 +1,58 @@
+from pathlib import Path
+
+import pytest
+
+from tasks.config import ConfigError, load_pipeline_config
+from tasks.modality_spec import load_modality_spec
+from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
+
+
+def test_shipped_config_and_spec_load():
+    cfg = load_pipeline_config(DEFAULT_PIPELINE)
+    assert cfg.alignment.control_hz == 10
+    assert cfg.validation.discrepancy_warn_ms == 20.0
+    assert cfg.validation.discrepancy_reject_ms == 50.0
+    assert cfg.validation.max_gap_periods == 4.0
+    assert cfg.validation.max_latency_ms == 100.0
+    spec = load_modality_spec(CONF_ROOT / cfg.modalities)
+    assert spec.required == ("rgb_primary", "joint_positions", "gripper_width")
+    assert spec.names == (
+        "rgb_primary",
+        "rgb_wrist",
+        "depth_primary",
+        "joint_positions",
+        "joint_velocities",
+        "gripper_width",
+        "force_torque",
+    )
+
+
+def test_unknown_key_names_key_and_file(tmp_path: Path):
+    p = tmp_path / "pipeline.yaml"
+    p.write_text("validation:\n  max_gap_period: 3\n")
+    with pytest.raises(ConfigError) as e:
+        load_pipeline_config(p)
+    assert "key 'validation.max_gap_period': Extra inputs are not permitted" in str(e.value)
+    assert str(p) in str(e.value)
+
+
+def test_control_rate_only_10_or_20(tmp_path: Path):
+    p = tmp_path / "pipeline.yaml"
+    p.write_text("alignment:\n  control_hz: 15\n")
+    with pytest.raises(ConfigError, match="key 'alignment.control_hz'"):
+        load_pipeline_config(p)
+    p.write_text("alignment:\n  control_hz: 20\n")
+    assert load_pipeline_config(p).alignment.control_hz == 20
+
+
+def test_yaml_syntax_error_names_line(tmp_path: Path):
+    p = tmp_path / "pipeline.yaml"
+    p.write_text("validation:\n  max_gap_periods: [4\n")
+    with pytest.raises(ConfigError, match=r"not valid YAML at line 3"):
+        load_pipeline_config(p)
+
+
+def test_slice_is_what_the_stage_reads():
+    cfg = load_pipeline_config(DEFAULT_PIPELINE)
+    s = cfg.slice("alignment", "export.gzip_level")
+    assert s == {"alignment": {"control_hz": 10, "max_staleness_periods": 4.0}, "export.gzip_level": 4}
