@@ -22,5 +22,7 @@ def configure(prefect_home: Path | None = None) -> None:
     """Set the offline defaults (values already in the environment win)."""
     if prefect_home is not None:
         os.environ.setdefault("PREFECT_HOME", str(prefect_home))
+    if "PREFECT_HOME" in os.environ:
+        Path(os.environ["PREFECT_HOME"]).mkdir(parents=True, exist_ok=True)  # Prefect makes one level only
     for k, v in QUIET_OFFLINE.items():
         os.environ.setdefault(k, v)

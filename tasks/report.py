@@ -13,13 +13,14 @@ from tasks.vocab import Status
 def episode_entry(rec: dict[str, Any], split: str | None) -> dict[str, Any]:
     """One episode of the report: status, split, every check with value and threshold."""
     entry = {
-        "episode_id": rec.get("episode_id") or rec["file"],
+        "episode_id": rec.get("episode_id") or rec["file"].rsplit("/", 1)[-1].removesuffix(".h5"),
         "file": rec["file"],
         "status": rec["status"],
         "split": split,
         "checks": rec["checks"],
         "reasons": rec["reasons"],
         "warnings": rec.get("warnings", []),
+        "stages": rec["stages"],  # per stage: key, cached or computed, seconds
     }
     for key in ("calibration", "robot", "steps"):
         if key in rec:

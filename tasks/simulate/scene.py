@@ -20,7 +20,7 @@ NEAR = 1e-3
 LIGHT = np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])  # towards the ceiling lamp
 AMBIENT, DIFFUSE = 0.42, 0.58
 TABLE_X, TABLE_Y = (-0.45, 1.05), (-0.80, 0.80)
-FLOOR_Z, WALL_X = -0.76, -1.30
+FLOOR_Z, WALL_X = -0.76, -0.95
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ def pixel_rays(K: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
 
 def shade(albedo: np.ndarray | tuple[float, float, float], n: np.ndarray) -> np.ndarray:
     """Lambert plus ambient; ``n`` (P, 3) unit normals -> (P, 3) colors."""
-    lam = np.clip(n @ LIGHT, 0.0, None)  # (P,)
+    lam = np.maximum(n @ LIGHT, 0.0)  # (P,)
     return np.asarray(albedo, dtype=np.float64)[None, :] * (AMBIENT + DIFFUSE * lam)[:, None]
 
 
@@ -113,7 +113,7 @@ def intersect(prim: Primitive, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray
         oc = o - prim.center  # (3,)
         b = d @ oc  # (P,)
         disc = b * b - (oc @ oc - prim.radius**2)
-        t = -b - np.sqrt(np.clip(disc, 0.0, None))
+        t = -b - np.sqrt(np.maximum(disc, 0.0))
         t = np.where((disc > 0) & (t > NEAR), t, np.inf)
         n = (o + np.where(np.isfinite(t), t, 0.0)[:, None] * d - prim.center) / prim.radius  # (P, 3)
         return t, n
@@ -144,17 +144,17 @@ def _capsule(cap: Capsule, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np
     C = baba * oaoa - baoa * baoa - cap.radius**2 * baba
     h = B * B - A * C
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_body = (-B - np.sqrt(np.clip(h, 0.0, None))) / np.where(np.abs(A) < 1e-12, 1e-12, A)
+        t_body = (-B - np.sqrt(np.maximum(h, 0.0))) / np.where(np.abs(A) < 1e-12, 1e-12, A)
     y = baoa + t_body * bard
     body = (h >= 0) & (y > 0) & (y < baba) & (t_body > NEAR)
     oc = np.where((y <= 0)[:, None], oa[None, :], (o - cap.b)[None, :])  # (P, 3)
     bb = np.einsum("ij,ij->i", d, oc)
     hh = bb * bb - (np.einsum("ij,ij->i", oc, oc) - cap.radius**2)
-    t_cap = -bb - np.sqrt(np.clip(hh, 0.0, None))
+    t_cap = -bb - np.sqrt(np.maximum(hh, 0.0))
     cap_ok = (h >= 0) & (hh > 0) & (t_cap > NEAR)
     t = np.where(body, t_body, np.where(cap_ok, t_cap, np.inf))
     p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d  # (P, 3)
-    s = np.clip(((p - cap.a) @ ba) / baba, 0.0, 1.0)
+    s = np.minimum(np.maximum(((p - cap.a) @ ba) / baba, 0.0), 1.0)
     n = (p - cap.a - s[:, None] * ba) / cap.radius
     return t, n
 
@@ -192,8 +192,12 @@ class CameraView:
             t_floor = np.where(d[..., 2] < 0, (FLOOR_Z - o[2]) / d[..., 2], np.inf)
             t_wall = np.where(d[..., 0] < 0, (WALL_X - o[0]) / d[..., 0], np.inf)
         p_table = o + np.where(np.isfinite(t_table), t_table, 0.0)[..., None] * d  # (H, W, 3)
-        on_table = (np.isfinite(t_table) & (p_table[..., 0] > TABLE_X[0]) & (p_table[..., 0] < TABLE_X[1])
-                    & (np.abs(p_table[..., 1]) < TABLE_Y[1]))
+        on_table = (
+            np.isfinite(t_table)
+            & (p_table[..., 0] > TABLE_X[0])
+            & (p_table[..., 0] < TABLE_X[1])
+            & (np.abs(p_table[..., 1]) < TABLE_Y[1])
+        )
         t_table = np.where(on_table, t_table, np.inf)
         rng = np.minimum(np.minimum(t_table, t_floor), t_wall)  # (H, W)
         color = np.full(rng.shape + (3,), 118.0)  # (H, W, 3) dim hall where nothing is in range
@@ -252,12 +256,13 @@ def apply_shadows(layer: Layer, blobs: list[tuple[np.ndarray, float, float]]) ->
     """
     if not blobs:
         return
+    gx, gy = layer.ground_xy[..., 0], layer.ground_xy[..., 1]  # (H, W) each
     dark = np.zeros(layer.rng.shape)  # (H, W)
     for p, sigma, strength in blobs:
         c = p[:2] - p[2] * LIGHT[:2] / LIGHT[2]  # where the lamp's ray through p meets the table
-        d2 = ((layer.ground_xy - c) ** 2).sum(axis=-1)  # (H, W)
-        dark += strength * np.exp(-d2 / (2.0 * sigma * sigma))
-    layer.color *= (1.0 - np.clip(dark, 0.0, 0.7) * layer.ground)[..., None]
+        d2 = (gx - c[0]) ** 2 + (gy - c[1]) ** 2
+        dark += strength * np.exp(d2 * (-0.5 / (sigma * sigma)))
+    layer.color *= (1.0 - np.minimum(dark, 0.7) * layer.ground)[..., None]
 
 
 def table_texture(p: np.ndarray, table: TableLook) -> np.ndarray:

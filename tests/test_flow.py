@@ -1,0 +1,202 @@
+"""The whole DAG under real local Prefect (ephemeral server, temporary home, offline)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from flows.build import run_build
+from tasks.paths import DEFAULT_PIPELINE
+from tasks.raw_format import read_raw_episode, write_raw_episode
+
+pytestmark = pytest.mark.flow
+PER_EPISODE = ("ingest", "validate", "align", "kinematics", "process")
+
+
+def _tree_sha(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _by_id(report: dict) -> dict[str, dict]:
+    return {e["file"].split("/")[-1][:-3]: e for e in report["episodes"]}
+
+
+def _counts(report: dict, stage: str) -> tuple[int, int]:
+    s = report["stages"].get(stage, {"computed": 0, "cached": 0})
+    return s["computed"], s["cached"]
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory) -> Path:
+    from tasks.simulate import simulate
+
+    root = tmp_path_factory.mktemp("sim")
+    simulate(root, episodes=14, seed=11, faults="all", image_size=48)
+    for p in (root / "raw").rglob("*"):
+        if p.is_file():
+            p.chmod(0o444)  # raw is read-only; a build that tried to write would fail loudly
+    return root
+
+
+@pytest.fixture(scope="module")
+def first(sim: Path, tmp_path_factory, prefect_harness):
+    out = tmp_path_factory.mktemp("out")
+    before = _tree_sha(sim / "raw")
+    report = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
+    return {"out": out, "report": report, "raw_before": before}
+
+
+def _fork(first: dict, tmp_path: Path) -> Path:
+    """A copy of the first build's output root, so each scenario starts from the same cache."""
+    out = tmp_path / "out"
+    shutil.copytree(first["out"], out)
+    return out
+
+
+def test_defective_rejected_with_right_check_clean_ok(sim: Path, first: dict):
+    labels = json.loads((sim / "labels.json").read_text())
+    eps = _by_id(first["report"])
+    assert set(eps) == set(labels["episodes"])
+    hard = {k: v for k, v in labels["episodes"].items() if v["expected_status"] == "rejected"}
+    assert len(hard) == 7
+    for stem, truth in labels["episodes"].items():
+        got = eps[stem]
+        if truth["expected_status"] == "rejected":
+            assert got["status"] == "rejected", (stem, truth, got["reasons"])
+            failed = {n for n, c in got["checks"].items() if not c["passed"] and c["severity"] == "reject"}
+            assert truth["expected_check"] in failed, (stem, truth["expected_check"], got["reasons"])
+            assert got["split"] is None
+        else:
+            assert got["status"] == "ok", (stem, truth["faults"], got["reasons"])
+            assert got["split"] in ("train", "val", "test")
+
+
+def test_outputs_on_disk(sim: Path, first: dict):
+    out, report = first["out"], first["report"]
+    export = out / "export" / report["dataset"] / report["version"]
+    assert (out / "export" / report["dataset"] / "LATEST").read_text().strip() == report["version"]
+    on_disk = json.loads((export / "report.json").read_text())
+    assert on_disk["episodes"] == report["episodes"]
+    ok = [e for e in report["episodes"] if e["status"] == "ok"]
+    files = sorted(p.relative_to(export / "hdf5").as_posix() for p in (export / "hdf5").rglob("*.h5"))
+    assert files == sorted(f"{e['split']}/{e['episode_id']}.h5" for e in ok)
+    assert sorted(p.stem for p in (out / "processed").glob("*.h5")) == sorted(e["episode_id"] for e in ok)
+    with h5py.File(export / "hdf5" / files[0]) as f:
+        T = f["timestamps_ns"].shape[0]
+        assert f["observations/rgb_primary"].dtype == np.uint8 and f["observations/rgb_primary"].shape[0] == T
+        assert f["observations/rgb_primary"].compression == "gzip"
+        assert f["observations/rgb_primary"].compression_opts == 4
+        assert f["observations/state"].shape == (T, 7)
+        assert f["actions"].shape == (T, 7)
+        assert f["observations/depth_primary"].dtype == np.float32
+        assert list(f["modality_mask"].attrs["names"])[:3] == ["rgb_primary", "rgb_wrist", "depth_primary"]
+        meta = json.loads(f["metadata"][()])
+        assert {"episode_id", "task_id", "robot", "success", "calibration_id", "calibration_revision"} <= set(meta)
+        assert f.attrs["language_instruction"]
+    splits = json.loads((export / "splits.json").read_text())
+    assert splits["method"] == "placeholder-hash"
+    assert any("PLACEHOLDER" in n for n in report["notes"])
+
+
+def test_raw_untouched(sim: Path, first: dict):
+    assert _tree_sha(sim / "raw") == first["raw_before"]
+
+
+def test_second_build_recomputes_nothing_per_episode(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    again = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
+    for stage in (*PER_EPISODE, "export_hdf5"):
+        computed, cached = _counts(again, stage)
+        assert computed == 0, stage
+        assert cached == _counts(first["report"], stage)[0], stage
+    assert [e["status"] for e in again["episodes"]] == [e["status"] for e in first["report"]["episodes"]]
+
+
+def test_threshold_edit_reruns_validation_not_reading(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg["validation"]["max_gap_periods"] = 4.5
+    conf = tmp_path / "conf"
+    shutil.copytree(DEFAULT_PIPELINE.parent, conf)
+    (conf / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
+    rep = run_build(sim / "raw", sim / "calib", out, conf / "pipeline.yaml")
+    n_read = _counts(first["report"], "ingest")[0]
+    n_valid = _counts(first["report"], "validate")[0]
+    assert _counts(rep, "ingest") == (0, n_read)
+    assert _counts(rep, "validate") == (n_valid, 0)
+    assert _counts(rep, "align") == (0, _counts(first["report"], "align")[0])  # alignment reads no threshold
+    assert _counts(rep, "process")[0] == _counts(first["report"], "process")[0]  # embeds the new checks
+    assert {e["episode_id"]: e["checks"]["longest_gap"]["threshold"] for e in rep["episodes"]
+            if "longest_gap" in e["checks"]} == {e["episode_id"]: 4.5 for e in rep["episodes"]
+                                                 if "longest_gap" in e["checks"]}
+
+
+def test_new_calibration_revision_reruns_only_that_rig(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    calib = tmp_path / "calib"
+    shutil.copytree(sim / "calib", calib)
+    src = sorted((calib / "rig-a").glob("*.yaml"))[0]
+    data = yaml.safe_load(src.read_text())
+    data["revision"] = int(data["revision"]) + 1
+    cam = data["cameras"]["rgb_primary"]
+    cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
+    (calib / "rig-a" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    first_eps = _by_id(first["report"])
+    reached_align = {s for s, e in first_eps.items() if "align" in e["stages"]}
+    rig_a = {s for s in reached_align if labels[s]["rig_id"] == "rig-a"}
+    assert rig_a and reached_align - rig_a
+    by = _by_id(rep)
+    for stem in reached_align:
+        assert by[stem]["calibration"]["revision"] == (data["revision"] if stem in rig_a else 1)
+        assert by[stem]["stages"]["ingest"]["cached"] is True
+        for stage in ("validate", "align", "kinematics", "process"):
+            assert by[stem]["stages"][stage]["cached"] is (stem not in rig_a), (stem, stage)
+        assert first_eps[stem]["status"] == by[stem]["status"]
+    assert _counts(rep, "ingest")[0] == 0
+    assert _counts(rep, "align")[0] == len(rig_a)
+    assert _counts(rep, "kinematics")[0] == len(rig_a)
+    assert _counts(rep, "process")[0] == len(rig_a)
+
+
+def test_adding_one_episode_computes_only_it(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    stem = next(s for s, v in labels.items() if not v["faults"])
+    src = next(raw.rglob(f"{stem}.h5"))
+    ep = read_raw_episode(src)
+    new_id = f"{stem}-copy"
+    write_raw_episode(src.with_name(f"{new_id}.h5"), replace(ep, episode_id=new_id,
+                                                              metadata={**ep.metadata, "episode_id": new_id}))
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    for stage in PER_EPISODE:
+        assert _counts(rep, stage)[0] == 1, stage
+    assert _by_id(rep)[new_id]["status"] == "ok"
+    assert len(rep["episodes"]) == len(first["report"]["episodes"]) + 1
+
+
+def test_prefect_is_local_offline_and_quiet(prefect_harness):
+    from prefect.settings import (
+        PREFECT_API_URL,
+        PREFECT_HOME,
+        PREFECT_LOGGING_LEVEL,
+        PREFECT_SERVER_ANALYTICS_ENABLED,
+    )
+
+    assert PREFECT_SERVER_ANALYTICS_ENABLED.value() is False
+    assert PREFECT_LOGGING_LEVEL.value() == "WARNING"
+    assert "databuild-prefect-home-" in str(PREFECT_HOME.value())
+    api = PREFECT_API_URL.value()
+    assert api is None or api.startswith("http://127.0.0.1")
