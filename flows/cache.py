@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -96,6 +96,24 @@ class StageCache:
     def write_record(build_dir: Path, record: dict[str, Any]) -> None:
         """Write the record last: its presence marks the outputs complete."""
         write_json_atomic(build_dir / RECORD, record)
+
+
+def run_cached(
+    cache: StageCache, stage: str, key: str, compute: Callable[[Path], tuple[dict[str, str], dict[str, Any]]]
+) -> tuple[dict[str, Any], bool]:
+    """The record of ``stage`` under ``key``: from cache, or by ``compute(build_dir) -> (outputs, info)``.
+
+    Returns:
+        The record and whether it came from cache.
+    """
+    hit = cache.lookup(stage, key)
+    if hit is not None:
+        return hit, True
+    with cache.build(stage, key) as d:
+        outputs, info = compute(d)
+        record = {"stage": stage, "key": key, "outputs": outputs, "info": info}
+        cache.write_record(d, record)
+    return record, False
 
 
 def publish_link(src: Path, dest: Path) -> None:

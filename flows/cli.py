@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,7 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def print_summary(report: dict[str, Any], out_root: Path) -> None:
+def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float | None = None) -> None:
     """The end-of-build table: outcomes with reasons, per-stage computed vs cached, wall time."""
     from rich.console import Console
     from rich.table import Table
@@ -60,9 +61,11 @@ def print_summary(report: dict[str, Any], out_root: Path) -> None:
     ep = Table(title=f"{report['dataset']} {report['version']}: episodes")
     for col in ("episode", "status", "split", "reason"):
         ep.add_column(col, overflow="fold")
-    for e in report["episodes"]:
-        why = "; ".join(e["reasons"]) if e["reasons"] else "; ".join(e.get("warnings", []))
-        ep.add_row(e["episode_id"], e["status"], e["split"] or "-", why[:160])
+    for e in sorted(report["episodes"], key=lambda e: e["episode_id"]):
+        failed = [n for n, c in e["checks"].items() if not c["passed"] and c.get("severity") != "warn"]
+        why = e["reasons"][0] if e["reasons"] else "; ".join(e.get("warnings", []))
+        head = f"[{', '.join(failed)}] " if len(failed) > 1 else ""
+        ep.add_row(e["episode_id"], e["status"], e["split"] or "-", (head + why)[:200])
     con.print(ep)
     st = Table(title="stages")
     for col in ("stage", "computed", "cached", "seconds"):
@@ -94,8 +97,9 @@ def _build(args: argparse.Namespace) -> int:
     configure(prefect_home=ctx.out_root / "cache" / "prefect")
     from flows.build import run_build
 
+    t0 = time.perf_counter()
     report = run_build(args.raw, args.calib, args.out, args.config, args.dataset, args.version)
-    print_summary(report, args.out)
+    print_summary(report, args.out, total_seconds=time.perf_counter() - t0)
     return 0
 
 

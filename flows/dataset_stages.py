@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from flows.cache import publish_link, stage_key
+from flows.cache import publish_link, run_cached, stage_key
 from flows.context import BuildContext
 from tasks import export_hdf5 as export_mod
 from tasks import splits as splits_mod
@@ -64,23 +64,20 @@ def _export_episodes(
                 "extra": extra,
             },
         )
-        hit = ctx.cache.lookup(Stage.EXPORT_HDF5.value, key)
-        if hit is None:
-            with ctx.cache.build(Stage.EXPORT_HDF5.value, key) as d:
-                export_mod.write_export_episode(
-                    d / f"{eid}.h5",
-                    Path(r["paths"]["processed"]),
-                    ctx.spec,
-                    shapes,
-                    extra_metadata=extra,
-                    gzip_level=ctx.cfg.export.gzip_level,
-                )
-                ctx.cache.write_record(
-                    d, {"stage": Stage.EXPORT_HDF5.value, "key": key, "outputs": {"episode": f"{eid}.h5"}, "info": {}}
-                )
-            counts["computed"] += 1
-        else:
-            counts["cached"] += 1
+
+        def compute(d: Path, r: dict[str, Any] = r, eid: str = eid, extra: dict[str, Any] = extra):
+            export_mod.write_export_episode(
+                d / f"{eid}.h5",
+                Path(r["paths"]["processed"]),
+                ctx.spec,
+                shapes,
+                extra_metadata=extra,
+                gzip_level=ctx.cfg.export.gzip_level,
+            )
+            return {"episode": f"{eid}.h5"}, {}
+
+        _, cached = run_cached(ctx.cache, Stage.EXPORT_HDF5.value, key, compute)
+        counts["cached" if cached else "computed"] += 1
         publish_link(ctx.cache.dir(Stage.EXPORT_HDF5.value, key) / f"{eid}.h5", staging / "hdf5" / split / f"{eid}.h5")
     return {**counts, "seconds": round(time.perf_counter() - t0, 4)}
 

@@ -8,7 +8,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tasks.config import ConfigError, format_validation_errors, load_yaml
 from tasks.vocab import Mount
@@ -73,6 +73,18 @@ class MarkerCalib(_Model):
 
     type: Literal["color", "aruco"]
     center_in_ee_frame: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hsv_low: tuple[int, int, int] | None = Field(None, description="color marker, OpenCV 8-bit HSV")
+    hsv_high: tuple[int, int, int] | None = None
+    dictionary: str | None = Field(None, description="aruco marker, e.g. DICT_4X4_50")
+    id: int | None = None
+
+    @model_validator(mode="after")
+    def _complete(self) -> MarkerCalib:
+        if self.type == "color" and (self.hsv_low is None or self.hsv_high is None):
+            raise ValueError("a color gripper_marker needs hsv_low and hsv_high")
+        if self.type == "aruco" and (self.dictionary is None or self.id is None):
+            raise ValueError("an aruco gripper_marker needs dictionary and id")
+        return self
 
 
 class Calibration(_Model):

@@ -3,8 +3,8 @@
 An aligned file holds ``/timestamps_ns``, ``/streams/<name>/{data,staleness_ns,valid,source_index}``
 (attrs: ``kind``, units, frame, rate_hz, names), ``/native/<name>/{data,timestamps_ns}`` and
 ``/force_torque_window/{mean,max_norm}``. A processed file is the aligned layout plus
-``/kinematics``, ``/modality_mask`` and the JSON records ``/metadata``, ``/validation``,
-``/provenance``.
+``/kinematics``, ``/modality_mask``, per-step extras such as ``/streams/<depth>/completion``,
+and the JSON records ``/metadata``, ``/validation``, ``/provenance``.
 """
 
 from __future__ import annotations
@@ -124,6 +124,7 @@ def write_processed(
     kinematics: dict[str, np.ndarray],
     modality_names: tuple[str, ...],
     modality_mask: np.ndarray,
+    stream_extras: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> None:
     """Assemble the processed episode: the aligned arrays (copied chunk-for-chunk) plus records."""
     with atomic_path(path) as tmp, h5py.File(aligned_path, "r") as src, h5py.File(tmp, "w") as f:
@@ -133,6 +134,9 @@ def write_processed(
         f.attrs["language_instruction"] = language_instruction
         for name in src:
             src.copy(src[name], f, name=name)
+        for stream, arrays in (stream_extras or {}).items():
+            for name, arr in arrays.items():
+                f["streams"][stream].create_dataset(name, data=arr)
         kin = f.create_group("kinematics")
         for name, arr in kinematics.items():
             kin.create_dataset(name, data=arr)
@@ -141,3 +145,10 @@ def write_processed(
         put_json(f, "metadata", metadata)
         put_json(f, "validation", validation)
         put_json(f, "provenance", provenance)
+
+
+def depth_completion(depth: np.ndarray) -> np.ndarray:
+    """Fraction of pixels with a depth return (non-zero) per frame: (T, H, W) -> (T,) float32."""
+    if depth.shape[0] == 0:
+        return np.zeros(0, np.float32)
+    return (depth.reshape(depth.shape[0], -1) > 0).mean(axis=1).astype(np.float32)  # (T,)
