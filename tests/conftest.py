@@ -15,9 +15,9 @@ from flows.prefect_env import configure  # noqa: E402
 
 configure()
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "reference-rig-sample"
-if not REFERENCE.is_dir():  # CI lays shared/ beside the clone
-    REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "reference-rig-sample"
+# shared/ sits beside the checkout (here and in CI); DATABUILD_SHARED points elsewhere.
+SHARED = Path(os.environ.get("DATABUILD_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+REFERENCE = SHARED / "data" / "reference-rig-sample"
 
 
 @pytest.fixture(scope="session")
