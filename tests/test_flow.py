@@ -200,3 +200,27 @@ def test_prefect_is_local_offline_and_quiet(prefect_harness):
     assert "databuild-prefect-home-" in str(PREFECT_HOME.value())
     api = PREFECT_API_URL.value()
     assert api is None or api.startswith("http://127.0.0.1")
+
+
+def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_path: Path, monkeypatch):
+    from flows import episode_stages
+
+    out = _fork(first, tmp_path)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    victim = next(s for s, v in labels.items() if not v["faults"])
+    real_align = episode_stages.align
+
+    def flaky(rec, ctx):
+        if rec["episode_id"] == victim:
+            raise MemoryError("simulated worker trouble")
+        return real_align(rec, ctx)
+
+    monkeypatch.setattr(episode_stages, "align", flaky)
+    rep = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
+    by = _by_id(rep)
+    assert by[victim]["status"] == "rejected"
+    assert by[victim]["reasons"] == [
+        "internal_error: unexpected error in stage align: MemoryError: simulated worker trouble"
+    ]
+    others = {s: e["status"] for s, e in by.items() if s != victim}
+    assert others == {s: e["status"] for s, e in _by_id(first["report"]).items() if s != victim}
