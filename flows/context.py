@@ -26,7 +26,7 @@ class BuildContext:
     raw_root: Path
     calib_root: Path
     out_root: Path
-    conf_root: Path
+    conf_dirs: tuple[Path, ...]  # the config file's folder, then the project's conf/
     cfg: PipelineConfig
     spec: ModalitySpec
     spec_sha256: str
@@ -37,12 +37,30 @@ class BuildContext:
         """The stage cache under the output root."""
         return StageCache(self.out_root / "cache")
 
+    @property
+    def conf_root(self) -> Path:
+        """The project's conf/, which calibrations may name URDFs relative to (contract 1.2)."""
+        return self.conf_dirs[-1]
+
     def robot_conf(self, robot: str) -> tuple[dict[str, Any], str]:
-        """``conf/robots/<robot>/robot.yaml`` (or ``conf/robots/<robot>.yaml``) and its sha256."""
-        for cand in (self.conf_root / "robots" / robot / "robot.yaml", self.conf_root / "robots" / f"{robot}.yaml"):
-            if cand.is_file():
-                return load_yaml(cand), hashlib.sha256(cand.read_bytes()).hexdigest()
-        raise ConfigError(f"metadata robot '{robot}' has no conf/robots/{robot}/robot.yaml; add the robot description")
+        """``<robots_dir>/<robot>/robot.yaml`` (or ``<robots_dir>/<robot>.yaml``) and its sha256."""
+        rel = (Path(self.cfg.robots_dir) / robot / "robot.yaml", Path(self.cfg.robots_dir) / f"{robot}.yaml")
+        found = conf_file(self.conf_dirs, *rel)
+        if found is None:
+            raise ConfigError(
+                f"metadata robot '{robot}' has no {rel[0]} under {', '.join(map(str, self.conf_dirs))}; "
+                "add the robot description"
+            )
+        return load_yaml(found), hashlib.sha256(found.read_bytes()).hexdigest()
+
+
+def conf_file(dirs: tuple[Path, ...], *candidates: Path) -> Path | None:
+    """The first candidate that exists, looking in each conf folder in turn."""
+    for base in dirs:
+        for rel in candidates:
+            if (base / rel).is_file():
+                return base / rel
+    return None
 
 
 def _check_out_root(out_root: Path) -> None:
@@ -58,8 +76,10 @@ def _check_out_root(out_root: Path) -> None:
 def load_context(raw_root: Path, calib_root: Path, out_root: Path, config_path: Path) -> BuildContext:
     """Load config, spec and calibrations and check the roots; raise BuildError/ConfigError first."""
     cfg = load_pipeline_config(config_path)
-    conf_root = config_path.parent if (config_path.parent / cfg.modalities).is_file() else CONF_ROOT
-    spec_path = conf_root / cfg.modalities
+    conf_dirs = tuple(dict.fromkeys((config_path.parent.resolve(), CONF_ROOT)))
+    spec_path = conf_file(conf_dirs, Path(cfg.modalities))
+    if spec_path is None:
+        raise ConfigError(f"{config_path}: key 'modalities': {cfg.modalities} not found beside it nor in {CONF_ROOT}")
     spec = load_modality_spec(spec_path)
     if not raw_root.is_dir():
         raise BuildError(f"raw root {raw_root} does not exist or is not a directory; pass --raw")
@@ -72,7 +92,7 @@ def load_context(raw_root: Path, calib_root: Path, out_root: Path, config_path: 
         raw_root=raw_root,
         calib_root=calib_root,
         out_root=out_root,
-        conf_root=conf_root,
+        conf_dirs=conf_dirs,
         cfg=cfg,
         spec=spec,
         spec_sha256=hashlib.sha256(canonical_json(spec.model_dump(mode="json")).encode()).hexdigest(),

@@ -125,8 +125,8 @@ def test_threshold_edit_reruns_validation_not_reading(sim: Path, first: dict, tm
     out = _fork(first, tmp_path)
     cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
     cfg["validation"]["max_gap_periods"] = 4.5
-    conf = tmp_path / "conf"
-    shutil.copytree(DEFAULT_PIPELINE.parent, conf)
+    conf = tmp_path / "conf"  # only pipeline.yaml: the spec and robots come from the project's conf/
+    conf.mkdir()
     (conf / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
     rep = run_build(sim / "raw", sim / "calib", out, conf / "pipeline.yaml")
     n_read = _counts(first["report"], "ingest")[0]
