@@ -30,6 +30,5 @@ export:
   split_fractions: [0.8, 0.1, 0.1]
 
 runner:
-  kind: threads                  # threads | dask
+  kind: threads                  # the local thread pool (Dask through prefect-dask is not wired yet)
   max_workers: 2
-  dask_address: null             # null: a LocalCluster with max_workers processes

@@ -118,20 +118,7 @@ def run_build(
 ) -> Record:
     """Run the flow with the task runner the config asks for."""
     ctx = load_context(raw_root, calib_root, out_root, config_path)
-    runner = ctx.cfg.runner
-    if runner.kind == "dask":
-        from prefect_dask import DaskTaskRunner
-
-        kwargs = (
-            {"address": runner.dask_address}
-            if runner.dask_address
-            else {
-                "cluster_kwargs": {"n_workers": runner.max_workers, "threads_per_worker": 1, "dashboard_address": None}
-            }
-        )
-        task_runner: Any = DaskTaskRunner(**kwargs)
-    else:
-        task_runner = ThreadPoolTaskRunner(max_workers=runner.max_workers)
+    task_runner = ThreadPoolTaskRunner(max_workers=ctx.cfg.runner.max_workers)
     return build_dataset.with_options(task_runner=task_runner)(
         str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version
     )

@@ -75,9 +75,10 @@ class ExportConfig(_Strict):
 class RunnerConfig(_Strict):
     """Where the flow's tasks run."""
 
-    kind: Literal["threads", "dask"] = Field("threads", description="threads (local) or dask")
-    max_workers: int = Field(2, ge=1, description="thread pool size or local Dask workers")
-    dask_address: str | None = Field(None, description="scheduler address; none starts a LocalCluster")
+    # Only the local thread pool so far; Dask (prefect-dask, batches of episodes per task) comes
+    # with the operations issue, and a config naming it fails here rather than half-working.
+    kind: Literal["threads"] = Field("threads", description="task runner: threads (local thread pool)")
+    max_workers: int = Field(2, ge=1, description="thread pool size")
 
 
 class PipelineConfig(_Strict):
