@@ -23,6 +23,23 @@ alignment:
   control_hz: 10                 # 10 (default) or 20
   max_staleness_periods: 4.0     # an aligned sample older than this many native periods is invalid
 
+kinematics:
+  action_source: measured        # measured: FK of consecutive steps | commanded: FK of joint_positions_cmd
+  gripper_polarity: open_is_1    # action[6]: open_is_1 (Octo / Open X-Embodiment) | closed_is_1
+
+features:
+  savgol_window: 11              # Savitzky-Golay window (control steps, odd)
+  savgol_order: 3
+  grasp_close_fraction: 0.95     # closed once the fingers covered 95% of open -> tightest width
+  grasp_open_fraction: 0.9       # open again below 90% (hysteresis)
+  grasp_min_travel_m: 0.005      # less finger travel is no grasp
+  contact_on_n: 2.0              # |F| after zero-offset compensation
+  contact_off_n: 1.5             # hysteresis
+  contact_min_duration_s: 0.05   # shorter bursts are ringing
+  contact_min_gap_s: 0.05        # shorter dips between two contacts (a load hand-over) are bridged
+  idle_speed_mps: 0.01
+  idle_angular_radps: 0.05
+
 export:
   dataset: databuild_demo
   version: 0.1.0

@@ -18,6 +18,7 @@ from flows.context import BuildContext
 from tasks import export_hdf5 as export_mod
 from tasks import splits as splits_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
+from tasks.conventions import conventions
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
 from tasks.vocab import Stage, Status
 
@@ -52,6 +53,8 @@ def _export_episodes(
             "calibration_revision": r["calibration"]["revision"],
             "urdf_sha256": r["robot"]["urdf_sha256"],
             "ee_frame": r["robot"]["ee_frame"],
+            "action_sources": r["derived"]["sources"],
+            "quality": r["derived"]["quality"],
         }
         key = stage_key(
             Stage.EXPORT_HDF5.value,
@@ -146,6 +149,7 @@ def assemble_dataset(
         )
         write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
+        write_json_atomic(staging / "conventions.json", conventions(ctx.cfg))
         _copy_assets(records, ctx, staging)
         stages = stage_totals(
             records,

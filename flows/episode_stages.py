@@ -10,7 +10,7 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 | validate   | ingest key, ``validation`` config, modality spec, calibration clock offsets + FT range |
 | align      | ingest key, ``alignment`` config, required streams, clock offsets, depth scales,       |
 |            | FT zero offset                                                                         |
-| kinematics | align key, URDF sha256, ee frame, robot.yaml sha256                                    |
+| kinematics | align key, URDF sha256, ee frame, robot.yaml sha256, ``kinematics`` + ``features`` config |
 | process    | ingest, validate, align, kinematics keys, modality spec                                |
 """
 
@@ -27,19 +27,19 @@ import numpy as np
 
 from flows.cache import file_sha256, publish_link, run_cached, stage_key
 from flows.context import BuildContext
-from tasks import actions as actions_mod
 from tasks import align as align_mod
+from tasks import derive as derive_mod
 from tasks import kinematics as kin_mod
 from tasks import validate as validate_mod
 from tasks.calibration import CalibrationError, CalibrationFile, resolve_urdf
 from tasks.config import ConfigError
-from tasks.processed_io import depth_completion, read_aligned, write_aligned, write_processed
+from tasks.processed_io import depth_completion, read_aligned, read_groups, write_aligned, write_groups, write_processed
 from tasks.raw_format import RawEpisodeError, read_raw_episode, write_raw_episode
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
 
 Record = dict[str, Any]
 INGEST_VERSION = 1
-PROCESS_VERSION = 2
+PROCESS_VERSION = 3
 
 
 def new_record(raw_root: Path, path: Path) -> Record:
@@ -253,30 +253,35 @@ def kinematics(rec: Record, ctx: BuildContext) -> Record:
         "ee_frame": calib.robot.ee_frame,
         "robot_conf": robot_sha,
     }
-    version = kin_mod.STAGE_VERSION * 1000 + actions_mod.STAGE_VERSION
-    key = stage_key(Stage.KINEMATICS.value, version, {}, inputs)
+    key = stage_key(Stage.KINEMATICS.value, derive_mod.STAGE_VERSION, ctx.cfg.slice("kinematics", "features"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         aligned, attrs = read_aligned(Path(rec["paths"]["aligned"]))
         names = attrs.get("joint_positions", {}).get("names")
         try:
             robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
-            max_width = float(robot_conf.get("gripper", {}).get("max_width", 0.08))
-            arrays = actions_mod.state_and_actions(aligned, robot, max_gripper_width=max_width)
+            derived = derive_mod.derive(
+                aligned,
+                robot,
+                kin=ctx.cfg.kinematics,
+                features=ctx.cfg.features,
+                max_gripper_width=float(robot_conf.get("gripper", {}).get("max_width", 0.08)),
+            )
         except kin_mod.KinematicsError as exc:
             return {}, {"error": f"{calib.robot.urdf}: {exc}"}
         with h5py.File(d / "kinematics.h5", "w") as f:
-            for name, arr in arrays.items():
-                f.create_dataset(name, data=arr)
-        info = {"urdf": calib.robot.urdf, "urdf_sha256": urdf_sha, "ee_frame": calib.robot.ee_frame}
-        return {"kinematics": "kinematics.h5"}, info
+            write_groups(f, derived.groups)
+        robot_ref = {"urdf": calib.robot.urdf, "urdf_sha256": urdf_sha, "ee_frame": calib.robot.ee_frame}
+        return {"kinematics": "kinematics.h5"}, {"robot": robot_ref, **derived.info}
 
     record, cached = run_cached(ctx.cache, Stage.KINEMATICS.value, key, compute)
     rec = _timed(rec, Stage.KINEMATICS, key, cached, t0)
-    if "error" in record["info"]:
-        return reject(rec, Check.ROBOT, record["info"]["error"])
+    info = record["info"]
+    if "error" in info:
+        return reject(rec, Check.ROBOT, info["error"])
     path = ctx.cache.dir(Stage.KINEMATICS.value, key) / "kinematics.h5"
-    return {**rec, "paths": {**rec["paths"], "kinematics": str(path)}, "robot": record["info"]}
+    derived_info = {k: v for k, v in info.items() if k != "robot"}
+    return {**rec, "paths": {**rec["paths"], "kinematics": str(path)}, "robot": info["robot"], "derived": derived_info}
 
 
 # --- process ----------------------------------------------------------------------------------
@@ -296,8 +301,6 @@ def process(rec: Record, ctx: BuildContext) -> Record:
             present = set(f["streams"])
             depth = [m.name for m in ctx.spec.of_kind(ModalityKind.DEPTH) if m.name in present]
             extras = {n: {"completion": depth_completion(f["streams"][n]["data"][()])} for n in depth}
-        with h5py.File(rec["paths"]["kinematics"], "r") as f:
-            kin = {n: f[n][()] for n in f}
         write_processed(
             d / f"{eid}.h5",
             Path(rec["paths"]["aligned"]),
@@ -309,8 +312,9 @@ def process(rec: Record, ctx: BuildContext) -> Record:
                 "stage_keys": upstream,
                 "calibration": rec["calibration"],
                 "robot": rec["robot"],
+                "derived": rec["derived"],
             },
-            kinematics=kin,
+            groups=read_groups(Path(rec["paths"]["kinematics"])),
             modality_names=ctx.spec.names,
             modality_mask=np.array([n in present for n in ctx.spec.names]),
             stream_extras=extras,

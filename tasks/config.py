@@ -6,7 +6,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from tasks.vocab import ActionSource, GripperPolarity
 
 
 class ConfigError(ValueError):
@@ -56,6 +58,47 @@ class AlignConfig(_Strict):
     )
 
 
+class KinematicsConfig(_Strict):
+    """How state and actions are derived (written into the export's conventions manifest)."""
+
+    action_source: ActionSource = Field(
+        ActionSource.MEASURED,
+        description="measured: FK of consecutive measured steps; commanded: FK of joint_positions_cmd at each step "
+        "relative to the measured pose (falls back to measured where no command covers the episode)",
+    )
+    gripper_polarity: GripperPolarity = Field(
+        GripperPolarity.OPEN_IS_1, description="action[6]: open_is_1 (Octo / Open X-Embodiment) or closed_is_1"
+    )
+
+
+class FeaturesConfig(_Strict):
+    """Derived features: Savitzky-Golay differentiation, grasp and contact detection, curation metrics."""
+
+    savgol_window: int = Field(11, ge=3, description="Savitzky-Golay window in control steps (odd)")
+    savgol_order: int = Field(3, ge=1, description="Savitzky-Golay polynomial order (< window)")
+    grasp_close_fraction: float = Field(
+        0.95, gt=0, le=1, description="closed when the fingers have covered this share of open -> tightest width"
+    )
+    grasp_open_fraction: float = Field(0.9, ge=0, lt=1, description="open again below this share (hysteresis)")
+    grasp_min_travel_m: float = Field(0.005, gt=0, description="less finger travel than this is no grasp")
+    contact_on_n: float = Field(2.0, gt=0, description="contact starts when |F| (zero-compensated) exceeds this")
+    contact_off_n: float = Field(1.5, gt=0, description="contact ends when |F| falls below this (hysteresis)")
+    contact_min_duration_s: float = Field(0.05, ge=0, description="shorter force bursts are ringing, not contact")
+    contact_min_gap_s: float = Field(0.05, ge=0, description="shorter gaps between two contacts are bridged")
+    idle_speed_mps: float = Field(0.01, gt=0, description="EE speed below which a step is idle")
+    idle_angular_radps: float = Field(0.05, gt=0, description="EE angular speed below which a step is idle")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FeaturesConfig:
+        if self.savgol_window % 2 == 0 or self.savgol_order >= self.savgol_window:
+            raise ValueError("savgol_window must be odd and greater than savgol_order")
+        if self.grasp_open_fraction >= self.grasp_close_fraction:
+            raise ValueError("grasp_open_fraction must be below grasp_close_fraction (hysteresis)")
+        if self.contact_off_n > self.contact_on_n:
+            raise ValueError("contact_off_n must not exceed contact_on_n (hysteresis)")
+        return self
+
+
 class ExportConfig(_Strict):
     """Export settings."""
 
@@ -89,6 +132,8 @@ class PipelineConfig(_Strict):
     robots_dir: str = Field("robots", description="robot descriptions, relative to this file")
     validation: ValidationConfig = ValidationConfig()
     alignment: AlignConfig = AlignConfig()
+    kinematics: KinematicsConfig = KinematicsConfig()
+    features: FeaturesConfig = FeaturesConfig()
     export: ExportConfig = ExportConfig()
     runner: RunnerConfig = RunnerConfig()
 

@@ -122,3 +122,16 @@ def load_robot(urdf: Path, ee_frame: str, joint_names: tuple[str, ...] | None = 
     """Load a URDF (kinematics only, no meshes), cached by content hash."""
     text = urdf.read_bytes()
     return _load(hashlib.sha256(text).hexdigest(), text.decode("utf-8"), ee_frame, joint_names)
+
+
+def pose_disagreement(fk_pose: np.ndarray, recorded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and rotation angle (rad) between FK and a rig's own ee_pose stream, per step.
+
+    A URDF or FK bug (wrong link, wrong tool frame, encoder offset) shows up here first.
+
+    Returns:
+        (T,) position error and (T,) angle in [0, pi].
+    """
+    pos = np.linalg.norm(fk_pose[:, :3] - recorded[:, :3], axis=1)  # (T,)
+    rel = Rotation.from_quat(recorded[:, 3:7]) * Rotation.from_quat(fk_pose[:, 3:7]).inv()
+    return pos, rel.magnitude()  # (T,), (T,)

@@ -121,7 +121,7 @@ def write_processed(
     metadata: dict[str, Any],
     validation: dict[str, Any],
     provenance: dict[str, Any],
-    kinematics: dict[str, np.ndarray],
+    groups: dict[str, dict[str, np.ndarray]],
     modality_names: tuple[str, ...],
     modality_mask: np.ndarray,
     stream_extras: dict[str, dict[str, np.ndarray]] | None = None,
@@ -137,14 +137,26 @@ def write_processed(
         for stream, arrays in (stream_extras or {}).items():
             for name, arr in arrays.items():
                 f["streams"][stream].create_dataset(name, data=arr)
-        kin = f.create_group("kinematics")
-        for name, arr in kinematics.items():
-            kin.create_dataset(name, data=arr)
+        write_groups(f, groups)
         f.create_dataset("modality_mask", data=modality_mask.astype(bool))
         f["modality_mask"].attrs["names"] = np.array(modality_names, dtype=h5py.string_dtype())
         put_json(f, "metadata", metadata)
         put_json(f, "validation", validation)
         put_json(f, "provenance", provenance)
+
+
+def write_groups(f: h5py.File, groups: dict[str, dict[str, np.ndarray]]) -> None:
+    """Write ``{group: {name: array}}`` (the kinematics stage's output layout)."""
+    for gname, arrays in groups.items():
+        g = f.require_group(gname)
+        for name, arr in arrays.items():
+            g.create_dataset(name, data=arr)
+
+
+def read_groups(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Read back what ``write_groups`` wrote."""
+    with h5py.File(path, "r") as f:
+        return {g: {n: f[g][n][()] for n in f[g]} for g in f}
 
 
 def depth_completion(depth: np.ndarray) -> np.ndarray:

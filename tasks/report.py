@@ -22,6 +22,11 @@ def episode_entry(rec: dict[str, Any], split: str | None) -> dict[str, Any]:
         "warnings": rec.get("warnings", []),
         "stages": rec["stages"],  # per stage: key, cached or computed, seconds
     }
+    if "derived" in rec:
+        entry["quality"] = rec["derived"]["quality"]
+        entry["action_sources"] = rec["derived"]["sources"]
+        if "fk_vs_recorded" in rec["derived"]:
+            entry["fk_vs_recorded"] = rec["derived"]["fk_vs_recorded"]
     for key in ("calibration", "robot", "steps"):
         if key in rec:
             entry[key] = rec[key]

@@ -102,6 +102,20 @@ class Stage(str, Enum):
     REPORT = "report"
 
 
+class GripperPolarity(str, Enum):
+    """Meaning of the gripper channel of ``action`` (Octo and Open X-Embodiment use 1 = open)."""
+
+    OPEN_IS_1 = "open_is_1"
+    CLOSED_IS_1 = "closed_is_1"
+
+
+class ActionSource(str, Enum):
+    """What the 7-D delta EE action is computed from."""
+
+    MEASURED = "measured"  # FK of consecutive measured joint positions
+    COMMANDED = "commanded"  # FK of the commanded joint target relative to the measured pose
+
+
 class Split(str, Enum):
     """Dataset splits."""
 

@@ -22,8 +22,11 @@ PER_EPISODE = ("ingest", "validate", "align", "kinematics", "process")
 
 
 def _tree_sha(root: Path) -> dict[str, str]:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _by_id(report: dict) -> dict[str, dict]:
@@ -135,9 +138,11 @@ def test_threshold_edit_reruns_validation_not_reading(sim: Path, first: dict, tm
     assert _counts(rep, "validate") == (n_valid, 0)
     assert _counts(rep, "align") == (0, _counts(first["report"], "align")[0])  # alignment reads no threshold
     assert _counts(rep, "process")[0] == _counts(first["report"], "process")[0]  # embeds the new checks
-    assert {e["episode_id"]: e["checks"]["longest_gap"]["threshold"] for e in rep["episodes"]
-            if "longest_gap" in e["checks"]} == {e["episode_id"]: 4.5 for e in rep["episodes"]
-                                                 if "longest_gap" in e["checks"]}
+    assert {
+        e["episode_id"]: e["checks"]["longest_gap"]["threshold"]
+        for e in rep["episodes"]
+        if "longest_gap" in e["checks"]
+    } == {e["episode_id"]: 4.5 for e in rep["episodes"] if "longest_gap" in e["checks"]}
 
 
 def test_new_calibration_revision_reruns_only_that_rig(sim: Path, first: dict, tmp_path: Path):
@@ -178,8 +183,9 @@ def test_adding_one_episode_computes_only_it(sim: Path, first: dict, tmp_path: P
     src = next(raw.rglob(f"{stem}.h5"))
     ep = read_raw_episode(src)
     new_id = f"{stem}-copy"
-    write_raw_episode(src.with_name(f"{new_id}.h5"), replace(ep, episode_id=new_id,
-                                                              metadata={**ep.metadata, "episode_id": new_id}))
+    write_raw_episode(
+        src.with_name(f"{new_id}.h5"), replace(ep, episode_id=new_id, metadata={**ep.metadata, "episode_id": new_id})
+    )
     rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
     for stage in PER_EPISODE:
         assert _counts(rep, stage)[0] == 1, stage
@@ -224,3 +230,89 @@ def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_p
     ]
     others = {s: e["status"] for s, e in by.items() if s != victim}
     assert others == {s: e["status"] for s, e in _by_id(first["report"]).items() if s != victim}
+
+
+def test_grasp_and_contact_match_simulator_truth(sim: Path, first: dict):
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    checked = 0
+    harmless = {"extrinsic_drift", "depth_bias", "joint_offset"}  # faults that leave gripper and FT timing alone
+    for stem, truth in labels.items():
+        if not set(truth["faults"]) <= harmless:
+            continue
+        with h5py.File(first["out"] / "processed" / f"{stem}.h5") as f:
+            ts = f["timestamps_ns"][()]
+            close, opened = f["features/grasp_close_steps"][()], f["features/grasp_open_steps"][()]
+            close_ns, open_ns = f["features/grasp_close_ns"][()], f["features/grasp_open_ns"][()]
+            contact = f["features/contact"][()]
+        period = int(1e9 / 10)
+        ev = truth["events_ns"]
+        assert len(close) == len(ev["grasp"]) == 1 and len(opened) == len(ev["release"]) == 1, stem
+        assert abs(int(close_ns[0]) - ev["grasp"][0]) <= period, stem
+        assert abs(int(open_ns[0]) - ev["release"][0]) <= period, stem
+        # the event's step is the step at or after the true event, or the next one
+        assert close[0] - np.searchsorted(ts, ev["grasp"][0]) in (0, 1), stem
+        assert opened[0] - np.searchsorted(ts, ev["release"][0]) in (0, 1), stem
+        want = np.zeros(ts.shape, bool)
+        near_edge = np.zeros(ts.shape, bool)
+        for a, b in ev["contact"]:
+            want |= (ts >= a) & (ts < b)
+            near_edge |= (np.abs(ts - a) <= period) | (np.abs(ts - b) <= period)
+        for a, b in ev["contact_ambiguous"]:  # the clean force within sensor noise of a threshold
+            near_edge |= (ts >= a) & (ts <= b)
+        assert want.any(), stem
+        assert np.array_equal(contact[~near_edge], want[~near_edge]), stem
+        assert (~near_edge).mean() > 0.8, stem  # the comparison covers most of the episode
+        checked += 1
+    assert checked >= 5
+
+
+def test_kinematics_provenance_metadata_and_conventions(first: dict):
+    out, report = first["out"], first["report"]
+    export = out / "export" / report["dataset"] / report["version"]
+    manifest = json.loads((export / "conventions.json").read_text())
+    assert manifest["actions"]["action"]["gripper"]["polarity"] == "1 = open, 0 = closed"
+    ok = [e for e in report["episodes"] if e["status"] == "ok"]
+    urdf_sha = hashlib.sha256((DEFAULT_PIPELINE.parent / "robots/panda/panda.urdf").read_bytes()).hexdigest()
+    for e in ok:
+        with h5py.File(out / "processed" / f"{e['episode_id']}.h5") as f:
+            prov = json.loads(f["provenance"][()])
+            assert prov["robot"] == {
+                "urdf": "robots/panda/panda.urdf",
+                "urdf_sha256": urdf_sha,
+                "ee_frame": "panda_hand_tcp",
+            }
+            T = f["timestamps_ns"].shape[0]
+            assert f["features/ee_linear_velocity"].shape == (T, 3)
+            assert f["kinematics/ee_pose"].shape == (T, 7)
+        with h5py.File(export / "hdf5" / e["split"] / f"{e['episode_id']}.h5") as f:
+            meta = json.loads(f["metadata"][()])
+            assert meta["urdf_sha256"] == urdf_sha and meta["ee_frame"] == "panda_hand_tcp"
+            q = meta["quality"]
+            assert q["n_grasps"] == 1 and 4.0 < q["duration_s"] < 9.0 and q["path_length_m"] > 0.2
+            assert e["quality"] == q
+            g = f["actions"][:, 6]
+            assert set(np.unique(g)) <= {0.0, 1.0} and g[0] == 1.0  # starts open: 1 = open
+
+
+def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    calib = tmp_path / "calib"
+    shutil.copytree(sim / "calib", calib)
+    src = sorted((calib / "rig-b").glob("*.yaml"))[0]
+    data = yaml.safe_load(src.read_text())
+    data["revision"] = int(data["revision"]) + 1
+    data["robot"]["ee_frame"] = "panda_tool"
+    (calib / "rig-b" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    by = _by_id(rep)
+    rig_b = [
+        s for s, e in _by_id(first["report"]).items() if "kinematics" in e["stages"] and labels[s]["rig_id"] == "rig-b"
+    ]
+    assert rig_b
+    for stem in rig_b:
+        assert by[stem]["status"] == "rejected"
+        detail = by[stem]["checks"]["robot"]["detail"]
+        assert detail.startswith("robots/panda/panda.urdf: ee_frame 'panda_tool' is not in the URDF (frames: ")
+    others = [s for s, e in by.items() if labels[s]["rig_id"] != "rig-b" and "kinematics" in e["stages"]]
+    assert others and all(by[s]["status"] == "ok" for s in others)

@@ -68,9 +68,7 @@ def build_episode(job: EpisodeJob, robot: RobotModel, q_home: np.ndarray) -> Epi
     """Generate one episode (in memory); the caller writes it."""
     r = _rngs(job.seed, job.index)
     scene = world.sample_scene(r["scene"])
-    pre = faultlib.pre_params(
-        job.fault, r["fault"], np.asarray(job.calib.cameras["rgb_primary"].T_base_camera)
-    )
+    pre = faultlib.pre_params(job.fault, r["fault"], np.asarray(job.calib.cameras["rgb_primary"].T_base_camera))
     plan = plan_episode(
         robot,
         r["motion"],
@@ -87,7 +85,7 @@ def build_episode(job: EpisodeJob, robot: RobotModel, q_home: np.ndarray) -> Epi
     t0 = rec_ns + int(r["robot"].integers(2_000_000, 40_000_000))
     dur_ns = int(round(plan.duration * NS_PER_S))
     obs = streams.robot_streams(r["robot"], plan, t0, dur_ns)
-    obs["force_torque"] = streams.ft_stream(
+    obs["force_torque"], ft_clean = streams.ft_stream(
         r["ft"], robot, plan, scene.object_mass, job.calib.force_torque, t0, dur_ns, pre.get("ft_lag_s", 0.0)
     )
     obs.update(
@@ -132,9 +130,7 @@ def build_episode(job: EpisodeJob, robot: RobotModel, q_home: np.ndarray) -> Epi
         if "camera_delta" in pre:
             cam = job.calib.cameras["rgb_primary"]
             detail["workspace_shift_px"] = round(
-                faultlib.reprojection_shift_px(
-                    np.asarray(cam.K), np.asarray(cam.T_base_camera), pre["camera_delta"]
-                ),
+                faultlib.reprojection_shift_px(np.asarray(cam.K), np.asarray(cam.T_base_camera), pre["camera_delta"]),
                 2,
             )
     episode = RawEpisode(
@@ -146,15 +142,58 @@ def build_episode(job: EpisodeJob, robot: RobotModel, q_home: np.ndarray) -> Epi
         actions=actions,
     )
     label = _label(job, scene, plan, phases, obs, detail, t0)
+    label["events_ns"] = event_truth(plan, ft_clean, t0)
     label["episode_id"] = meta["episode_id"]  # what the file claims (differs from the file stem for bad_id)
     return EpisodeResult(
         episode=episode,
         narrations=language.narrations(r["language"], phases, scene.slots),
-        captions=language.captions(
-            r["language"], phases, offset_s + plan.duration, scene.slots, scene.success
-        ),
+        captions=language.captions(r["language"], phases, offset_s + plan.duration, scene.slots, scene.success),
         label=label,
     )
+
+
+CONTACT_ON_N, CONTACT_OFF_N = 2.0, 1.5  # the pipeline's default contact hysteresis (conf features.contact_*)
+AMBIGUOUS_N = 0.25  # FT noise, hum and drift reach about this far
+CONTACT_MIN_S = 0.05  # minimum duration of a contact, and of a gap between two (shorter gaps merge)
+
+
+def event_truth(plan: Plan, ft_clean: np.ndarray, t0: int) -> dict[str, Any]:
+    """Ground-truth event times in host ns: finger contact, release, and force-contact intervals.
+
+    Contact intervals come from the noise-free force magnitude with the pipeline's default
+    hysteresis (in above ``CONTACT_ON_N``, out below ``CONTACT_OFF_N``), kept when at least
+    ``CONTACT_MIN_S`` long after merging gaps shorter than that: the physical events the
+    detector should find in the noisy stream.
+    """
+    force = np.linalg.norm(ft_clean[:, :3], axis=1)  # (N,) on the 1 kHz plan grid
+    ns = t0 + np.round(plan.t * NS_PER_S).astype(np.int64)  # (N,)
+    intervals, start = [], None
+    for i, f in enumerate(force):  # a plain loop: independent of the pipeline's vectorised detector
+        if start is None and f > CONTACT_ON_N:
+            start = i
+        elif start is not None and f < CONTACT_OFF_N:
+            intervals.append((start, i))
+            start = None
+    if start is not None:
+        intervals.append((start, len(force) - 1))
+    merged: list[tuple[int, int]] = []
+    for a, b in intervals:
+        if merged and plan.t[a] - plan.t[merged[-1][1]] < CONTACT_MIN_S:
+            merged[-1] = (merged[-1][0], b)
+        else:
+            merged.append((a, b))
+    intervals = merged
+    # where the clean force sits within sensor noise of a threshold, noisy data may go either way
+    near = (np.abs(force - CONTACT_ON_N) < AMBIGUOUS_N) | (np.abs(force - CONTACT_OFF_N) < AMBIGUOUS_N)  # (N,)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], near.astype(np.int8), [0]])))
+    ambiguous = [[int(ns[a]), int(ns[min(b, len(ns) - 1)])] for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    return {
+        "contact_ambiguous": ambiguous,
+        "grasp": [int(ns[plan.grasp_index])],
+        "release": [int(ns[plan.release_index])],
+        "contact": [[int(ns[a]), int(ns[b])] for a, b in intervals if plan.t[b] - plan.t[a] >= CONTACT_MIN_S],
+        "contact_hysteresis_n": [CONTACT_ON_N, CONTACT_OFF_N],
+    }
 
 
 def _label(

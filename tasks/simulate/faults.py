@@ -94,9 +94,7 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def pre_params(
-    name: str | None, rng: np.random.Generator, T_base_cam: np.ndarray | None = None
-) -> dict[str, Any]:
+def pre_params(name: str | None, rng: np.random.Generator, T_base_cam: np.ndarray | None = None) -> dict[str, Any]:
     """What a fault changes before the episode is generated (camera pose, FT lag, length).
 
     ``T_base_cam`` (4, 4) is the calibrated pose of rgb_primary (needed by extrinsic_drift).
@@ -208,9 +206,7 @@ def apply_fault(
     if name == "depth_bias":
         s = obs["depth_primary"]
         bias_units = int(round(0.03 / float(s.attrs["depth_scale"])))
-        data = np.where(s.data > 0, np.minimum(s.data.astype(np.int64) + bias_units, 65535), 0).astype(
-            np.uint16
-        )
+        data = np.where(s.data > 0, np.minimum(s.data.astype(np.int64) + bias_units, 65535), 0).astype(np.uint16)
         _replace(obs, "depth_primary", data=data)
         return {"bias_m": 0.03}
     if name == "joint_offset":
@@ -231,9 +227,7 @@ def _collide(obs: dict[str, Stream], rng: np.random.Generator, ctx: dict[str, An
     t_hit = ctx["phases"]["lower"][1] - 0.1
     i0 = int(np.searchsorted(t, t_hit))
     data = s.data.copy()
-    ramp = np.clip(np.arange(n_sat + 40) / 20.0, 0, 1) * np.clip(
-        (n_sat + 40 - np.arange(n_sat + 40)) / 20.0, 0, 1
-    )
+    ramp = np.clip(np.arange(n_sat + 40) / 20.0, 0, 1) * np.clip((n_sat + 40 - np.arange(n_sat + 40)) / 20.0, 0, 1)
     seg = slice(i0, min(i0 + n_sat + 40, len(t)))
     data[seg, 2] -= rng.uniform(1.6, 2.2) * rng_lim[2] * ramp[: seg.stop - seg.start]
     data = np.clip(data, -rng_lim, rng_lim)

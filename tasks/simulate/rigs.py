@@ -164,9 +164,7 @@ RIGS: tuple[RigSpec, ...] = (
         rig_id="rig-a",
         letter="a",
         # OpenCV rig: raw BGR; the RGB-D camera's PTP clock runs on TAI (37 s ahead of UTC).
-        primary=_primary(
-            (1.32, 0.46, 0.80), -37_000_412_000, Encoding.RAW, ColorOrder.BGR, (0.6, -0.9), 58.0
-        ),
+        primary=_primary((1.32, 0.46, 0.80), -37_000_412_000, Encoding.RAW, ColorOrder.BGR, (0.6, -0.9), 58.0),
         wrist=_wrist(1_795_650_000_000_000_000, True),  # wrist camera stamps with its boot clock
         wrist_day_parity=0,
         has_depth=True,
@@ -267,8 +265,6 @@ def write_calibration(calib_root: Path, rig: RigSpec, image_size: int) -> Calibr
     """Write ``<calib_root>/<rig_id>/<calibration_id>.yaml`` and load it back through the model."""
     path = calib_root / rig.rig_id / f"{CALIBRATION_ID}.yaml"
     text = "# Simulated rig calibration (databuild tasks.simulate), contract 1.2\n"
-    text += yaml.safe_dump(
-        calibration_dict(rig, image_size), sort_keys=False, default_flow_style=None, width=110
-    )
+    text += yaml.safe_dump(calibration_dict(rig, image_size), sort_keys=False, default_flow_style=None, width=110)
     write_bytes_atomic(path, text.encode("utf-8"))
     return load_calibration(path)  # raises CalibrationError if the contract model rejects it

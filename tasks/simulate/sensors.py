@@ -37,9 +37,7 @@ def periodic_ns(
     return (start_ns + np.round(np.arange(n) * period + jitter)).astype(np.int64)
 
 
-def drop_mask(
-    rng: np.random.Generator, n: int, count: int, pair: bool = False, margin: int = 5
-) -> np.ndarray:
+def drop_mask(rng: np.random.Generator, n: int, count: int, pair: bool = False, margin: int = 5) -> np.ndarray:
     """Keep-mask losing ``count`` isolated samples (and one pair if ``pair``), never at the ends.
 
     Dropped samples are kept apart, so the longest gap is 2 periods (3 with a pair).
@@ -70,9 +68,7 @@ def arrival_order(rng: np.random.Generator, n: int, duplicate: bool, swap: bool)
     return idx
 
 
-def ft_truth(
-    plan: Plan, T_flange: np.ndarray, p_tcp: np.ndarray, mass: float, rng: np.random.Generator
-) -> np.ndarray:
+def ft_truth(plan: Plan, T_flange: np.ndarray, p_tcp: np.ndarray, mass: float, rng: np.random.Generator) -> np.ndarray:
     """Noise-free wrench on the flange sensor over the dense grid, sensor frame, no zero offset.
 
     The carried object's weight and inertia, plus the contact transients a real gripper
@@ -99,9 +95,7 @@ def ft_truth(
     push = rng.uniform(4.0, 10.0)
     impact = push * (
         1.2 * np.exp(-(((t - t_set) / 0.025) ** 2))
-        + 0.5
-        * np.clip((t - t_set + 0.04) / 0.04, 0, 1)
-        * (1 - np.clip((t - plan.phases["retreat"][0]) / 0.12, 0, 1))
+        + 0.5 * np.clip((t - t_set + 0.04) / 0.04, 0, 1) * (1 - np.clip((t - plan.phases["retreat"][0]) / 0.12, 0, 1))
     )
     f_world[:, 2] += impact  # the pad pushes the held object (and the hand) up
     nearest = np.clip(np.round(t / 0.01).astype(int), 0, T_flange.shape[0] - 1)
@@ -165,9 +159,7 @@ def finish_rgb(
         (F, H, W, 3) uint8 RGB.
     """
     f = color.shape[0]
-    exposure = (
-        1.0 + 0.012 * rng.standard_normal(f) + 0.02 * np.sin(np.linspace(0, rng.uniform(1, 3), f))
-    )  # (F,)
+    exposure = 1.0 + 0.012 * rng.standard_normal(f) + 0.02 * np.sin(np.linspace(0, rng.uniform(1, 3), f))  # (F,)
     vig = vignette(color.shape[1], vignetting).astype(np.float32)  # (H, W)
     gain = np.asarray(tint, np.float32)[None, None, :] * vig[:, :, None]  # (H, W, 3)
     img = color.astype(np.float32, copy=True)  # (F, H, W, 3)

@@ -33,9 +33,7 @@ def robot_streams(rng: np.random.Generator, plan: Plan, t0: int, dur_ns: int) ->
     ts_g = sensors.periodic_ns(rng, t0 + 550_000, t0 + dur_ns, 100.0, 350_000, 1_000_000)
     keep_g = sensors.drop_mask(rng, ts_g.shape[0], int(rng.integers(1, 4)))
     ts_g = ts_g[keep_g]
-    w = sample(plan.t, plan.width[:, None], (ts_g - t0) / NS_PER_S) + rng.normal(
-        0.0, 2e-5, (ts_g.shape[0], 1)
-    )
+    w = sample(plan.t, plan.width[:, None], (ts_g - t0) / NS_PER_S) + rng.normal(0.0, 2e-5, (ts_g.shape[0], 1))
     joint = {"units": "rad", "frame": "joint", "rate_hz": 100.0, "names": list(ARM_JOINTS)}
     return {
         "joint_positions": Stream("joint_positions", OBS, q, ts, attrs=joint),
@@ -59,8 +57,12 @@ def ft_stream(
     t0: int,
     dur_ns: int,
     lag_s: float,
-) -> Stream:
-    """Force-torque at 1 kHz: raw (zero offset included), host-stamped; ``lag_s`` delays the events."""
+) -> tuple[Stream, np.ndarray]:
+    """Force-torque at 1 kHz: raw (zero offset included), host-stamped; ``lag_s`` delays the events.
+
+    Returns:
+        The stream and the noise-free wrench on the plan's dense grid (N, 6), the contact truth.
+    """
     sub = plan.q[::10]  # (M, 7) 100 Hz is plenty for the sensor's orientation and the load's motion
     T = robot.frame_poses(sub, "panda_link8")  # (M, 4, 4) flange = sensor
     p_tcp = robot.frame_poses(sub)[:, :3, 3]  # (M, 3)
@@ -69,14 +71,10 @@ def ft_stream(
         rng, t0 + 600_000, t0 + dur_ns + int(rng.integers(0, 30_000_000)), 1000.0, 200_000, 450_000
     )
     keep = sensors.drop_mask(rng, ts.shape[0], int(rng.integers(3, 12)), pair=True)
-    ts = ts[keep][
-        sensors.arrival_order(rng, int(keep.sum()), bool(rng.random() < 0.3), bool(rng.random() < 0.5))
-    ]
+    ts = ts[keep][sensors.arrival_order(rng, int(keep.sum()), bool(rng.random() < 0.3), bool(rng.random() < 0.5))]
     s = (ts - t0) / NS_PER_S - 0.0002
-    raw = sensors.ft_measure(
-        rng, sample(plan.t, dense, s - lag_s), s, np.asarray(ft.zero_offset), np.asarray(ft.range)
-    )
-    return Stream(
+    raw = sensors.ft_measure(rng, sample(plan.t, dense, s - lag_s), s, np.asarray(ft.zero_offset), np.asarray(ft.range))
+    stream = Stream(
         "force_torque",
         OBS,
         raw,
@@ -88,11 +86,10 @@ def ft_stream(
             "names": list(FT_NAMES),
         },
     )
+    return stream, dense
 
 
-def _latency(
-    rng: np.random.Generator, n: int, lo_ms: float, hi_ms: float, steady: bool = False
-) -> np.ndarray:
+def _latency(rng: np.random.Generator, n: int, lo_ms: float, hi_ms: float, steady: bool = False) -> np.ndarray:
     """Receive minus capture per frame: a per-episode base plus one-sided transfer jitter, (n,) ns."""
     base = rng.uniform(lo_ms, hi_ms) * 1e6
     sd, cap = (1.0e6, 3.0e6) if steady else (2.5e6, 10.0e6)
@@ -168,9 +165,7 @@ def camera_streams(
         period = NS_PER_S / 30.0
         # Triggered with the primary camera a few ms later; one frame either side so it covers it.
         wcap = np.concatenate([cap[:1] - round(period), cap, cap[-1:] + round(period)])
-        wcap = (
-            wcap + int(rng.uniform(1e6, 4e6)) + np.round(rng.normal(0, 1e5, wcap.shape[0])).astype(np.int64)
-        )
+        wcap = wcap + int(rng.uniform(1e6, 4e6)) + np.round(rng.normal(0, 1e5, wcap.shape[0])).astype(np.int64)
         wcal = calib.cameras["rgb_wrist"]
         wposes = world.poses_at(robot, plan, (wcap - t0) / NS_PER_S)
         wcolor, _ = world.render_wrist(

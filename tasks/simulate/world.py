@@ -82,7 +82,9 @@ def sample_scene(rng: np.random.Generator) -> SceneSpec:
         slots=slots,
         object_albedo=albedo,
         object_size=size,
-        object_mass=float(rng.uniform(0.08, 0.45)),
+        # light blocks weigh well under the 1.5-2 N contact hysteresis band, heavy ones well over
+        # it, so "carrying is contact" is a clear yes or no rather than a coin flip on sensor noise
+        object_mass=float(rng.uniform(0.05, 0.1) if rng.random() < 0.5 else rng.uniform(0.32, 0.45)),
         start_xy=start,
         start_yaw=float(start_yaw),
         pad_xy=pad,
@@ -139,9 +141,7 @@ def poses_at(robot: RobotModel, plan: Plan, s: np.ndarray) -> Poses:
     return Poses(frames=frames, object=obj)
 
 
-def moving_primitives(
-    fr: np.ndarray, T_obj: np.ndarray, scene: SceneSpec, arm: bool = True
-) -> list[Primitive]:
+def moving_primitives(fr: np.ndarray, T_obj: np.ndarray, scene: SceneSpec, arm: bool = True) -> list[Primitive]:
     """Object, fingers, marker and (optionally) arm links of one frame; ``fr`` (8, 4, 4)."""
     ee = fr[5]
     prims: list[Primitive] = [Box(T_obj, scene.object_size / 2, scene.object_albedo)]

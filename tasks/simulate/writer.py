@@ -142,9 +142,7 @@ def simulate(
     calib_files = {rig.rig_id: write_calibration(calib_root, rig, image_size) for rig in RIGS}
     robot = load_robot(CONF_ROOT / URDF, EE_FRAME, ARM_JOINTS)
     q_home = np.asarray(load_yaml(CONF_ROOT / "robots" / "panda" / "robot.yaml")["home"], dtype=np.float64)
-    jobs = _schedule(
-        seed, episodes, {k: v.calib for k, v in calib_files.items()}, assignment, image_size, control_hz
-    )
+    jobs = _schedule(seed, episodes, {k: v.calib for k, v in calib_files.items()}, assignment, image_size, control_hz)
     _remove_stale(out)
     labels: dict[str, Any] = {
         "format": LABELS_FORMAT,
