@@ -65,6 +65,18 @@ def _fork(first: dict, tmp_path: Path) -> Path:
     return out
 
 
+def _new_revision(sim: Path, tmp_path: Path, rig: str, change) -> tuple[Path, dict]:
+    """A copy of the calibration root where ``rig`` has a new revision, edited by ``change``."""
+    calib = tmp_path / "calib"
+    shutil.copytree(sim / "calib", calib)
+    src = sorted((calib / rig).glob("*.yaml"))[0]
+    data = yaml.safe_load(src.read_text())
+    data["revision"] = int(data["revision"]) + 1
+    change(data)
+    (calib / rig / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    return calib, data
+
+
 def test_defective_rejected_with_right_check_clean_ok(sim: Path, first: dict):
     labels = json.loads((sim / "labels.json").read_text())
     eps = _by_id(first["report"])
@@ -147,14 +159,12 @@ def test_threshold_edit_reruns_validation_not_reading(sim: Path, first: dict, tm
 
 def test_new_calibration_revision_reruns_only_that_rig(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
-    calib = tmp_path / "calib"
-    shutil.copytree(sim / "calib", calib)
-    src = sorted((calib / "rig-a").glob("*.yaml"))[0]
-    data = yaml.safe_load(src.read_text())
-    data["revision"] = int(data["revision"]) + 1
-    cam = data["cameras"]["rgb_primary"]
-    cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
-    (calib / "rig-a" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+
+    def shift_clock(data: dict) -> None:
+        cam = data["cameras"]["rgb_primary"]
+        cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
+
+    calib, data = _new_revision(sim, tmp_path, "rig-a", shift_clock)
     rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     first_eps = _by_id(first["report"])
@@ -296,13 +306,7 @@ def test_kinematics_provenance_metadata_and_conventions(first: dict):
 
 def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
-    calib = tmp_path / "calib"
-    shutil.copytree(sim / "calib", calib)
-    src = sorted((calib / "rig-b").glob("*.yaml"))[0]
-    data = yaml.safe_load(src.read_text())
-    data["revision"] = int(data["revision"]) + 1
-    data["robot"]["ee_frame"] = "panda_tool"
-    (calib / "rig-b" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    calib, _ = _new_revision(sim, tmp_path, "rig-b", lambda d: d["robot"].update(ee_frame="panda_tool"))
     rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     by = _by_id(rep)
