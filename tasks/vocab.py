@@ -87,6 +87,12 @@ class Check(str, Enum):
     CAUSALITY = "causality"
     TIMELINE = "timeline"
     INTERNAL = "internal_error"
+    # cross-modal consistency (flag, never reject)
+    EE_PROJECTION = "ee_projection"
+    FORCE_CONTACT_LAG = "force_contact_lag"
+    JOINT_EE_VELOCITY = "joint_ee_velocity"
+    DEPTH_FK = "depth_fk"
+    CAMERA_ACTION_LAG = "camera_action_lag"
 
 
 class Stage(str, Enum):
