@@ -1,0 +1,79 @@
+"""Benchmark: detection recall per soft fault and false-positive rate on clean episodes.
+
+Simulates episodes with mixed soft faults at several seeds, runs the consistency checks that
+exist so far on each, and prints, per fault type, the share of its episodes that some check
+flags, plus the share of clean episodes flagged. Never asserts. The targets (issue 4):
+recall >= 95% for every fault type, false positives <= 2% on clean episodes.
+Run: .venv/bin/python bench/bench_consistency.py [--seeds 4] [--episodes 30] [--image-size 64]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from collections import defaultdict
+from datetime import datetime
+from pathlib import Path
+
+from tasks import align as align_mod
+from tasks.calibration import index_calibrations, resolve_urdf
+from tasks.check_geometry import GeometryParams
+from tasks.check_projection import ProjectionParams
+from tasks.consistency import consistency_checks
+from tasks.kinematics import load_robot
+from tasks.paths import CONF_ROOT
+from tasks.raw_format import read_raw_episode
+from tasks.simulate import SOFT_FAULTS, simulate
+
+
+def flagged_checks(path: Path, calib_root: Path) -> tuple[list[str], dict[str, float | None]]:
+    raw = read_raw_episode(path)
+    when = datetime.fromisoformat(raw.metadata["recorded_at"].replace("Z", "+00:00"))
+    c = index_calibrations(calib_root).resolve(raw.metadata["rig_id"], when).calib
+    aligned = align_mod.align(
+        raw,
+        c.clock_offsets(),
+        control_hz=10,
+        required=("rgb_primary", "joint_positions", "gripper_width"),
+        max_staleness_periods=4,
+        depth_scales=c.depth_scales(),
+        ft_zero_offset=c.force_torque.zero_offset,
+    )
+    robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
+    res = consistency_checks(aligned, robot, c, projection=ProjectionParams(), geometry=GeometryParams())
+    return [k for k, v in res.checks.items() if not v.passed], {k: v.value for k, v in res.checks.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--image-size", type=int, default=64)
+    args = ap.parse_args()
+    faults = ",".join(SOFT_FAULTS)
+    hits: dict[str, list[bool]] = defaultdict(list)
+    values: dict[str, list[dict]] = defaultdict(list)
+    for seed in range(args.seeds):
+        root = Path(tempfile.mkdtemp(prefix=f"bench-consistency-{seed}-"))
+        # several rounds of every soft fault per seed, the rest clean
+        labels = {"episodes": {}}
+        per_round = len(SOFT_FAULTS) + 2
+        for r in range(max(1, args.episodes // per_round)):
+            sub = root / f"round{r}"
+            lab = simulate(sub, episodes=per_round, seed=1000 * seed + r, faults=faults, image_size=args.image_size)
+            labels["episodes"].update({(sub, k): v for k, v in lab["episodes"].items()})
+        for (sub, stem), truth in labels["episodes"].items():
+            flags, vals = flagged_checks(next((sub / "raw").rglob(f"{stem}.h5")), sub / "calib")
+            kind = truth["faults"][0] if truth["faults"] else "clean"
+            hits[kind].append(bool(flags))
+            values[kind].append(vals)
+    print(f"seeds {args.seeds}, image size {args.image_size}; checks: ee_projection.<camera>, depth_fk.<depth>")
+    for kind in [*SOFT_FAULTS, "clean"]:
+        h = hits.get(kind, [])
+        rate = sum(h) / len(h) if h else float("nan")
+        label = "false-positive rate" if kind == "clean" else "recall"
+        print(f"{kind:18s} n={len(h):4d}  {label} {rate:6.1%}")
+
+
+if __name__ == "__main__":
+    main()
