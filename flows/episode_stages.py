@@ -11,7 +11,7 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 | align      | ingest key, ``alignment`` config, required streams, clock offsets, depth scales,       |
 |            | FT zero offset                                                                         |
 | kinematics | align key, URDF sha256, ee frame, robot.yaml sha256, ``kinematics`` + ``features`` config |
-| process    | ingest, validate, align, kinematics keys, modality spec                                |
+| process    | ingest, validate, align, kinematics keys, modality spec, calibration sha256 (provenance) |
 """
 
 from __future__ import annotations
@@ -293,7 +293,9 @@ def process(rec: Record, ctx: BuildContext) -> Record:
         return rec
     t0 = time.perf_counter()
     upstream = {s.value: _key_of(rec, s) for s in (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS)}
-    key = stage_key(Stage.PROCESS.value, PROCESS_VERSION, {}, {**upstream, "spec": ctx.spec_sha256})
+    # the calibration ref goes into the provenance, so a revision that changes nothing upstream still re-assembles
+    inputs = {**upstream, "spec": ctx.spec_sha256, "calibration": rec["calibration"]["sha256"]}
+    key = stage_key(Stage.PROCESS.value, PROCESS_VERSION, {}, inputs)
     eid = rec["episode_id"]
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:

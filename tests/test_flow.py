@@ -320,3 +320,24 @@ def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dic
         assert detail.startswith("robots/panda/panda.urdf: ee_frame 'panda_tool' is not in the URDF (frames: ")
     others = [s for s, e in by.items() if labels[s]["rig_id"] != "rig-b" and "kinematics" in e["stages"]]
     assert others and all(by[s]["status"] == "ok" for s in others)
+
+
+def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+
+    def nudge_camera(data: dict) -> None:
+        data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
+
+    calib, data = _new_revision(sim, tmp_path, "rig-a", nudge_camera)
+    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    by = _by_id(rep)
+    reached = [s for s, e in by.items() if "process" in e["stages"]]
+    rig_a = [s for s in reached if labels[s]["rig_id"] == "rig-a"]
+    assert rig_a and len(rig_a) < len(reached)
+    for stem in reached:
+        for stage in ("ingest", "validate", "align", "kinematics"):
+            assert by[stem]["stages"][stage]["cached"] is True, (stem, stage)
+        assert by[stem]["stages"]["process"]["cached"] is (stem not in rig_a), stem
+    with h5py.File(out / "processed" / f"{rig_a[0]}.h5") as f:
+        assert json.loads(f["provenance"][()])["calibration"]["revision"] == data["revision"]
