@@ -341,3 +341,12 @@ def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, firs
         assert by[stem]["stages"]["process"]["cached"] is (stem not in rig_a), stem
     with h5py.File(out / "processed" / f"{rig_a[0]}.h5") as f:
         assert json.loads(f["provenance"][()])["calibration"]["revision"] == data["revision"]
+
+
+def test_reference_rig_builds_ok(reference_rig: Path, tmp_path: Path, prefect_harness):
+    rep = run_build(reference_rig / "raw", reference_rig / "calib", tmp_path / "out", DEFAULT_PIPELINE)
+    assert {e["episode_id"]: e["status"] for e in rep["episodes"]} == {"ref7-e0002": "ok", "ref7-e0016": "ok"}
+    export = tmp_path / "out" / "export" / rep["dataset"] / rep["version"]
+    assert sorted(p.name for p in (export / "hdf5").rglob("*.h5")) == ["ref7-e0002.h5", "ref7-e0016.h5"]
+    for e in rep["episodes"]:
+        assert e["robot"]["ee_frame"] == "panda_grasptarget" and e["quality"]["n_grasps"] == 1
