@@ -40,6 +40,16 @@ features:
   idle_speed_mps: 0.01
   idle_angular_radps: 0.05
 
+consistency:                     # failed checks flag the episode for review (review_queue.csv, reviews.jsonl)
+  projection_max_median_frac: 0.03     # EE projection: median marker error, share of the image diagonal
+  projection_within_tol_frac: 0.02
+  projection_min_visible_frames: 5
+  marker_min_pixels: 6
+  depth_max_error_m: 0.02              # depth vs FK: median distance
+  depth_radius_px: 2
+  depth_min_frames: 5
+  expected_flag_rate: [0.05, 0.15]     # the report warns outside this band
+
 export:
   dataset: databuild_demo
   version: 0.1.0

@@ -63,6 +63,12 @@ def kinematics_task(rec: Record, ctx: BuildContext) -> Record:
     return _guarded("kinematics", episode_stages.kinematics, rec, ctx)
 
 
+@task(name="consistency", **_TASK_OPTS)
+def consistency_task(rec: Record, ctx: BuildContext) -> Record:
+    """Cross-modal consistency checks of one episode."""
+    return _guarded("consistency", episode_stages.consistency, rec, ctx)
+
+
 @task(name="process", **_TASK_OPTS)
 def process_task(rec: Record, ctx: BuildContext) -> Record:
     """Assemble one processed episode."""
@@ -75,7 +81,7 @@ def assemble_task(records: list[Record], ctx: BuildContext, dataset: str, versio
     return dataset_stages.assemble_dataset(records, ctx, dataset=dataset, version=version, started=started)
 
 
-PIPELINE = (ingest_task, validate_task, align_task, kinematics_task, process_task)
+PIPELINE = (ingest_task, validate_task, align_task, kinematics_task, consistency_task, process_task)
 
 
 def _settle(future: PrefectFuture, rec: Record) -> Record:

@@ -20,8 +20,19 @@ from tasks import splits as splits_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
-from tasks.vocab import Stage, Status
+from tasks.reviews import apply_reviews, exportable, parse_reviews
+from tasks.vocab import Check, Stage, Status
 
+CONSISTENCY_CHECKS = {
+    c.value
+    for c in (
+        Check.EE_PROJECTION,
+        Check.DEPTH_FK,
+        Check.FORCE_CONTACT_LAG,
+        Check.JOINT_EE_VELOCITY,
+        Check.CAMERA_ACTION_LAG,
+    )
+}
 PLACEHOLDER_NOTE = (
     "splits are a PLACEHOLDER (stable hash of the episode id, not stratified); "
     "stratified splits come with the splits issue"
@@ -29,13 +40,9 @@ PLACEHOLDER_NOTE = (
 
 
 def assign_splits(records: list[dict[str, Any]], ctx: BuildContext) -> dict[str, str]:
-    """episode_id -> split for every exportable (``ok``) episode."""
+    """episode_id -> split for every exportable episode (ok, or flagged and accepted by a reviewer)."""
     frac = ctx.cfg.export.split_fractions
-    return {
-        r["episode_id"]: splits_mod.hash_split(r["episode_id"], frac).value
-        for r in records
-        if r["status"] == Status.OK.value
-    }
+    return {r["episode_id"]: splits_mod.hash_split(r["episode_id"], frac).value for r in records if exportable(r)}
 
 
 def _export_episodes(
@@ -55,6 +62,12 @@ def _export_episodes(
             "ee_frame": r["robot"]["ee_frame"],
             "action_sources": r["derived"]["sources"],
             "quality": r["derived"]["quality"],
+            "consistency": {
+                n: {k: c[k] for k in ("passed", "value", "threshold")}
+                for n, c in r["checks"].items()
+                if n.split(".")[0] in CONSISTENCY_CHECKS
+            },
+            "review": r.get("review"),
         }
         key = stage_key(
             Stage.EXPORT_HDF5.value,
@@ -105,6 +118,34 @@ def _copy_assets(records: list[dict[str, Any]], ctx: BuildContext, staging: Path
                     break
 
 
+def _copy_previews(records: list[dict[str, Any]], staging: Path) -> dict[str, dict[str, str]]:
+    """Preview PNGs of flagged episodes into ``previews/<episode_id>/``; returns their export-relative paths."""
+    out: dict[str, dict[str, str]] = {}
+    for r in records:
+        if r["status"] != Status.FLAGGED.value:
+            continue
+        for check, src in r.get("previews", {}).items():
+            rel = Path("previews") / r["episode_id"] / f"{check}.png"
+            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, staging / rel)
+            out.setdefault(r["episode_id"], {})[check] = rel.as_posix()
+    return out
+
+
+def flag_rate_warnings(records: list[dict[str, Any]], band: tuple[float, float]) -> list[str]:
+    """A warning when the share of flagged episodes (of those not rejected) is outside the expected band."""
+    checked = [r for r in records if r["status"] != Status.REJECTED.value]
+    if not checked:
+        return []
+    rate = sum(r["status"] == Status.FLAGGED.value for r in checked) / len(checked)
+    if band[0] <= rate <= band[1]:
+        return []
+    return [
+        f"flag rate {rate:.1%} of {len(checked)} checked episodes is outside the expected "
+        f"{band[0]:.0%}-{band[1]:.0%} (consistency.expected_flag_rate): look at the rig or the thresholds"
+    ]
+
+
 def publish(staging: Path, final: Path) -> None:
     """Swap the staged version into place and point ``LATEST`` at it."""
     trash = None
@@ -119,7 +160,11 @@ def publish(staging: Path, final: Path) -> None:
 
 def prune_processed(records: list[dict[str, Any]], ctx: BuildContext) -> None:
     """processed/ mirrors this build: drop files of episodes that are now rejected or gone."""
-    keep = {Path(r["paths"]["processed"]).name for r in records if r.get("paths", {}).get("processed")}
+    keep = {
+        Path(r["paths"]["processed"]).name
+        for r in records
+        if r.get("paths", {}).get("processed") and r["status"] != Status.REJECTED.value
+    }
     pdir = ctx.out_root / "processed"
     if pdir.is_dir():
         for p in pdir.glob("*.h5"):
@@ -132,6 +177,8 @@ def assemble_dataset(
 ) -> dict[str, Any]:
     """Splits, export, report; publish the version atomically. Returns the report."""
     t0 = time.perf_counter()
+    reviews = parse_reviews(ctx.raw_root / "reviews.jsonl")
+    records = apply_reviews(records, reviews)
     splits = assign_splits(records, ctx)
     t_splits = round(time.perf_counter() - t0, 4)
     root = ctx.out_root / "export" / dataset
@@ -147,7 +194,8 @@ def assemble_dataset(
             staging / "splits.json",
             {"method": splits_mod.METHOD, "note": PLACEHOLDER_NOTE, "episodes": splits, "counts": counts},
         )
-        write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records).encode())
+        previews = _copy_previews(records, staging)
+        write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
         write_json_atomic(staging / "conventions.json", conventions(ctx.cfg))
         _copy_assets(records, ctx, staging)
@@ -159,8 +207,13 @@ def assemble_dataset(
             },
         )
         t_rep = time.perf_counter()
+        notes = [
+            PLACEHOLDER_NOTE,
+            *reviews.problems,
+            *flag_rate_warnings(records, ctx.cfg.consistency.expected_flag_rate),
+        ]
         report = build_report(
-            dataset, version, records, splits, stages, [PLACEHOLDER_NOTE], wall_seconds=time.perf_counter() - started
+            dataset, version, records, splits, stages, notes, wall_seconds=time.perf_counter() - started
         )
         report["stages"][Stage.REPORT.value] = {
             "computed": 1,

@@ -11,7 +11,8 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 | align      | ingest key, ``alignment`` config, required streams, clock offsets, depth scales,       |
 |            | FT zero offset                                                                         |
 | kinematics | align key, URDF sha256, ee frame, robot.yaml sha256, ``kinematics`` + ``features`` config |
-| process    | ingest, validate, align, kinematics keys, modality spec, calibration sha256 (provenance) |
+| consistency| align, kinematics keys, calibration cameras + gripper marker, ``consistency`` config     |
+| process    | all the keys above, modality spec, calibration sha256 (provenance)                     |
 """
 
 from __future__ import annotations
@@ -23,11 +24,13 @@ from pathlib import Path
 from typing import Any
 
 import h5py
+import imageio.v3 as iio
 import numpy as np
 
 from flows.cache import file_sha256, publish_link, run_cached, stage_key
 from flows.context import BuildContext
 from tasks import align as align_mod
+from tasks import consistency as consistency_mod
 from tasks import derive as derive_mod
 from tasks import kinematics as kin_mod
 from tasks import validate as validate_mod
@@ -39,7 +42,7 @@ from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, S
 
 Record = dict[str, Any]
 INGEST_VERSION = 1
-PROCESS_VERSION = 3
+PROCESS_VERSION = 4
 
 
 def new_record(raw_root: Path, path: Path) -> Record:
@@ -284,6 +287,56 @@ def kinematics(rec: Record, ctx: BuildContext) -> Record:
     return {**rec, "paths": {**rec["paths"], "kinematics": str(path)}, "robot": info["robot"], "derived": derived_info}
 
 
+# --- consistency ------------------------------------------------------------------------------
+
+
+def consistency(rec: Record, ctx: BuildContext) -> Record:
+    """Cross-modal checks; a failure flags the episode for review (a preview PNG per failed camera)."""
+    if _rejected(rec):
+        return rec
+    t0 = time.perf_counter()
+    calib = ctx.calibs.by_path(rec["calibration_path"]).calib
+    calib_slice = {
+        "cameras": {n: c.model_dump(mode="json") for n, c in calib.cameras.items()},
+        "gripper_marker": calib.gripper_marker.model_dump(mode="json") if calib.gripper_marker else None,
+    }
+    inputs = {"align": _key_of(rec, Stage.ALIGN), "kinematics": _key_of(rec, Stage.KINEMATICS), "calib": calib_slice}
+    key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
+
+    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+        aligned, attrs = read_aligned(Path(rec["paths"]["aligned"]))
+        names = attrs.get("joint_positions", {}).get("names")
+        urdf = resolve_urdf(ctx.calib_root, ctx.conf_root, calib.robot.urdf)
+        robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
+        projection, geometry = consistency_mod.params(ctx.cfg.consistency)
+        result = consistency_mod.consistency_checks(aligned, robot, calib, projection=projection, geometry=geometry)
+        outputs = {}
+        for name, img in result.previews.items():
+            outputs[f"preview:{name}"] = f"{name}.png"
+            iio.imwrite(d / f"{name}.png", img)
+        checks = {n: c.to_json() for n, c in result.checks.items()}
+        # "<check>.<camera>: value ... > threshold ...: detail"
+        reasons = [f"{n}: {c.reason().split(': ', 1)[1]}" for n, c in result.checks.items() if not c.passed]
+        return outputs, {"checks": checks, "reasons": reasons, "metrics": result.metrics}
+
+    record, cached = run_cached(ctx.cache, Stage.CONSISTENCY.value, key, compute)
+    rec = _timed(rec, Stage.CONSISTENCY, key, cached, t0)
+    info = record["info"]
+    previews = {
+        n.removeprefix("preview:"): str(ctx.cache.dir(Stage.CONSISTENCY.value, key) / f)
+        for n, f in record["outputs"].items()
+    }
+    status = Status.FLAGGED.value if info["reasons"] and rec["status"] == Status.OK.value else rec["status"]
+    return {
+        **rec,
+        "status": status,
+        "checks": {**rec["checks"], **info["checks"]},
+        "reasons": [*rec["reasons"], *info["reasons"]],
+        "consistency": info["metrics"],
+        "previews": previews,
+    }
+
+
 # --- process ----------------------------------------------------------------------------------
 
 
@@ -292,7 +345,8 @@ def process(rec: Record, ctx: BuildContext) -> Record:
     if _rejected(rec):
         return rec
     t0 = time.perf_counter()
-    upstream = {s.value: _key_of(rec, s) for s in (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS)}
+    stages = (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS, Stage.CONSISTENCY)
+    upstream = {s.value: _key_of(rec, s) for s in stages}
     # the calibration ref goes into the provenance, so a revision that changes nothing upstream still re-assembles
     inputs = {**upstream, "spec": ctx.spec_sha256, "calibration": rec["calibration"]["sha256"]}
     key = stage_key(Stage.PROCESS.value, PROCESS_VERSION, {}, inputs)
@@ -308,7 +362,12 @@ def process(rec: Record, ctx: BuildContext) -> Record:
             Path(rec["paths"]["aligned"]),
             language_instruction=rec["language_instruction"],
             metadata=rec["metadata"],
-            validation={"status": rec["status"], "checks": rec["checks"], "metrics": rec.get("metrics", {})},
+            validation={
+                "status": rec["status"],
+                "checks": rec["checks"],
+                "metrics": rec.get("metrics", {}),
+                "consistency": rec.get("consistency", {}),
+            },
             provenance={
                 "raw_file": rec["file"],
                 "stage_keys": upstream,

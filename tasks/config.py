@@ -99,6 +99,23 @@ class FeaturesConfig(_Strict):
         return self
 
 
+class ConsistencyConfig(_Strict):
+    """Cross-modal consistency thresholds. A failed check flags the episode for review (never rejects)."""
+
+    projection_max_median_frac: float = Field(
+        0.03, gt=0, description="EE projection: median marker error allowed, as a share of the image diagonal"
+    )
+    projection_within_tol_frac: float = Field(0.02, gt=0, description="a frame is within tolerance below this share")
+    projection_min_visible_frames: int = Field(5, ge=1, description="fewer usable frames: the check does not run")
+    marker_min_pixels: int = Field(6, ge=1, description="smallest marker blob that counts as seen")
+    depth_max_error_m: float = Field(0.02, gt=0, description="depth vs FK: median distance allowed, m")
+    depth_radius_px: int = Field(2, ge=0, description="pixels around the projection that must mostly have depth")
+    depth_min_frames: int = Field(5, ge=1, description="fewer usable depth frames: the check does not run")
+    expected_flag_rate: tuple[float, float] = Field(
+        (0.05, 0.15), description="the report warns when the dataset's flag rate falls outside this band"
+    )
+
+
 class ExportConfig(_Strict):
     """Export settings."""
 
@@ -134,6 +151,7 @@ class PipelineConfig(_Strict):
     alignment: AlignConfig = AlignConfig()
     kinematics: KinematicsConfig = KinematicsConfig()
     features: FeaturesConfig = FeaturesConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
     export: ExportConfig = ExportConfig()
     runner: RunnerConfig = RunnerConfig()
 

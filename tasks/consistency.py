@@ -7,14 +7,23 @@ stale is not mistaken for a bad extrinsic. Results are named ``<check>.<camera>`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from tasks.calibration import Calibration, CameraCalib, DepthCalib
 from tasks.check_geometry import GeometryParams, depth_fk_check
-from tasks.check_projection import ProjectionParams, camera_poses, ee_projection_check
+from tasks.check_projection import (
+    ProjectionParams,
+    camera_poses,
+    detect_marker,
+    ee_projection_check,
+    marker_points_in_camera,
+    project_points,
+)
+from tasks.config import ConsistencyConfig
 from tasks.episode import AlignedEpisode
 from tasks.kinematics import RobotModel
 from tasks.validate_timing import CheckResult
@@ -29,6 +38,36 @@ class ConsistencyResult:
 
     checks: dict[str, CheckResult]
     metrics: dict[str, Any]
+    previews: dict[str, np.ndarray] = field(default_factory=dict)  # failed check -> (H, W, 3) RGB worst frame
+
+
+def params(cfg: ConsistencyConfig) -> tuple[ProjectionParams, GeometryParams]:
+    """The check functions' parameters from the ``consistency`` config."""
+    return (
+        ProjectionParams(
+            max_median_error_frac=cfg.projection_max_median_frac,
+            within_tol_frac=cfg.projection_within_tol_frac,
+            min_visible_frames=cfg.projection_min_visible_frames,
+            min_marker_pixels=cfg.marker_min_pixels,
+        ),
+        GeometryParams(
+            max_depth_error_m=cfg.depth_max_error_m,
+            depth_radius_px=cfg.depth_radius_px,
+            min_depth_frames=cfg.depth_min_frames,
+        ),
+    )
+
+
+def draw_preview(frame: np.ndarray, projected: np.ndarray, detected: np.ndarray | None) -> np.ndarray:
+    """The frame with the FK marker projection (red ring) and the detected marker (green cross)."""
+    img = np.ascontiguousarray(frame.copy())  # (H, W, 3) RGB
+    r = max(2, frame.shape[0] // 32)
+    if np.all(np.isfinite(projected)):
+        cv2.circle(img, (int(round(projected[0])), int(round(projected[1]))), r, (255, 0, 0), 1, cv2.LINE_AA)
+    if detected is not None:
+        u, v = int(round(detected[0])), int(round(detected[1]))
+        cv2.drawMarker(img, (u, v), (0, 255, 0), cv2.MARKER_CROSS, 2 * r, 1)
+    return img
 
 
 def frame_times_ns(aligned: AlignedEpisode, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -61,6 +100,7 @@ def consistency_checks(
     """Run the marker-projection and depth-vs-FK checks on every calibrated camera the episode has."""
     checks: dict[str, CheckResult] = {}
     metrics: dict[str, Any] = {}
+    previews: dict[str, np.ndarray] = {}
     marker = calib.gripper_marker
     if marker is None or marker.type != "color":
         return ConsistencyResult(checks, {"skipped": "no color gripper_marker in the calibration"})
@@ -85,8 +125,14 @@ def consistency_checks(
             camera=name,
             mount=cam.mount,
         )
-        checks[f"{Check.EE_PROJECTION.value}.{name}"] = result
-        metrics[f"{Check.EE_PROJECTION.value}.{name}"] = m
+        key = f"{Check.EE_PROJECTION.value}.{name}"
+        checks[key], metrics[key] = result, m
+        if not result.passed and m.get("worst_frame") is not None:
+            w = int(m["worst_frame"])
+            frame = aligned.observations[name].data[valid][w]
+            uv = project_points(marker_points_in_camera(marker_base[w : w + 1], T_base_cam[w]), cam.K, cam.dist)[0]
+            seen, _ = detect_marker(frame, marker.hsv_low, marker.hsv_high, min_pixels=projection.min_marker_pixels)
+            previews[key] = draw_preview(frame, uv, seen)
     for name, dcal in calib.cameras.items():
         if not isinstance(dcal, DepthCalib) or name not in aligned.observations:
             continue
@@ -105,4 +151,4 @@ def consistency_checks(
         )
         checks[f"{Check.DEPTH_FK.value}.{name}"] = result
         metrics[f"{Check.DEPTH_FK.value}.{name}"] = m
-    return ConsistencyResult(checks, metrics)
+    return ConsistencyResult(checks, metrics, previews)

@@ -7,6 +7,7 @@ import io
 from typing import Any
 
 from tasks.modality_spec import ModalitySpec
+from tasks.reviews import review_line
 from tasks.vocab import Status
 
 
@@ -27,7 +28,7 @@ def episode_entry(rec: dict[str, Any], split: str | None) -> dict[str, Any]:
         entry["action_sources"] = rec["derived"]["sources"]
         if "fk_vs_recorded" in rec["derived"]:
             entry["fk_vs_recorded"] = rec["derived"]["fk_vs_recorded"]
-    for key in ("calibration", "robot", "steps"):
+    for key in ("calibration", "robot", "steps", "review", "consistency"):
         if key in rec:
             entry[key] = rec[key]
     return entry
@@ -67,17 +68,45 @@ def build_report(
     }
 
 
-def review_queue_csv(records: list[dict[str, Any]]) -> str:
-    """Flagged episodes with their failing checks, one row per failed check."""
+def review_queue_csv(records: list[dict[str, Any]], previews: dict[str, dict[str, str]]) -> str:
+    """Flagged episodes, one row per failed check, with the preview and the lines that decide them."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["episode_id", "file", "check", "value", "threshold", "detail"])
+    w.writerow(
+        [
+            "episode_id",
+            "file",
+            "check",
+            "value",
+            "threshold",
+            "detail",
+            "preview",
+            "review",
+            "accept_line",
+            "reject_line",
+        ]
+    )
     for r in records:
         if r["status"] != Status.FLAGGED.value:
             continue
+        eid = r["episode_id"]
+        decided = r.get("review", {}).get("decision", "")
         for name, c in sorted(r["checks"].items()):
             if not c["passed"] and c.get("severity") == "flag":
-                w.writerow([r["episode_id"], r["file"], name, c["value"], c["threshold"], c["detail"]])
+                w.writerow(
+                    [
+                        eid,
+                        r["file"],
+                        name,
+                        c["value"],
+                        c["threshold"],
+                        c["detail"],
+                        previews.get(eid, {}).get(name, ""),
+                        decided,
+                        review_line(eid, "accept"),
+                        review_line(eid, "reject"),
+                    ]
+                )
     return buf.getvalue()
 
 

@@ -87,6 +87,7 @@ class Check(str, Enum):
     CAUSALITY = "causality"
     TIMELINE = "timeline"
     INTERNAL = "internal_error"
+    REVIEW = "review"
     # cross-modal consistency (flag, never reject)
     EE_PROJECTION = "ee_projection"
     FORCE_CONTACT_LAG = "force_contact_lag"
@@ -102,6 +103,7 @@ class Stage(str, Enum):
     VALIDATE = "validate"
     ALIGN = "align"
     KINEMATICS = "kinematics"
+    CONSISTENCY = "consistency"
     PROCESS = "process"
     SPLITS = "splits"
     EXPORT_HDF5 = "export_hdf5"

@@ -18,7 +18,7 @@ from tasks.paths import DEFAULT_PIPELINE
 from tasks.raw_format import read_raw_episode, write_raw_episode
 
 pytestmark = pytest.mark.flow
-PER_EPISODE = ("ingest", "validate", "align", "kinematics", "process")
+PER_EPISODE = ("ingest", "validate", "align", "kinematics", "consistency", "process")
 
 
 def _tree_sha(root: Path) -> dict[str, str]:
@@ -90,6 +90,8 @@ def test_defective_rejected_with_right_check_clean_ok(sim: Path, first: dict):
             failed = {n for n, c in got["checks"].items() if not c["passed"] and c["severity"] == "reject"}
             assert truth["expected_check"] in failed, (stem, truth["expected_check"], got["reasons"])
             assert got["split"] is None
+        elif truth["faults"]:  # soft faults: flagged when a consistency check sees them (test_soft_faults_flagged)
+            assert got["status"] in ("ok", "flagged"), (stem, truth["faults"], got["reasons"])
         else:
             assert got["status"] == "ok", (stem, truth["faults"], got["reasons"])
             assert got["split"] in ("train", "val", "test")
@@ -104,7 +106,8 @@ def test_outputs_on_disk(sim: Path, first: dict):
     ok = [e for e in report["episodes"] if e["status"] == "ok"]
     files = sorted(p.relative_to(export / "hdf5").as_posix() for p in (export / "hdf5").rglob("*.h5"))
     assert files == sorted(f"{e['split']}/{e['episode_id']}.h5" for e in ok)
-    assert sorted(p.stem for p in (out / "processed").glob("*.h5")) == sorted(e["episode_id"] for e in ok)
+    processed = sorted(e["episode_id"] for e in report["episodes"] if e["status"] != "rejected")
+    assert sorted(p.stem for p in (out / "processed").glob("*.h5")) == processed  # flagged ones too
     with h5py.File(export / "hdf5" / files[0]) as f:
         T = f["timestamps_ns"].shape[0]
         assert f["observations/rgb_primary"].dtype == np.uint8 and f["observations/rgb_primary"].shape[0] == T
@@ -319,7 +322,8 @@ def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dic
         detail = by[stem]["checks"]["robot"]["detail"]
         assert detail.startswith("robots/panda/panda.urdf: ee_frame 'panda_tool' is not in the URDF (frames: ")
     others = [s for s, e in by.items() if labels[s]["rig_id"] != "rig-b" and "kinematics" in e["stages"]]
-    assert others and all(by[s]["status"] == "ok" for s in others)
+    first_by = _by_id(first["report"])
+    assert others and all(by[s]["status"] == first_by[s]["status"] for s in others)
 
 
 def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, first: dict, tmp_path: Path):
@@ -350,3 +354,76 @@ def test_reference_rig_builds_ok(reference_rig: Path, tmp_path: Path, prefect_ha
     assert sorted(p.name for p in (export / "hdf5").rglob("*.h5")) == ["ref7-e0002.h5", "ref7-e0016.h5"]
     for e in rep["episodes"]:
         assert e["robot"]["ee_frame"] == "panda_grasptarget" and e["quality"]["n_grasps"] == 1
+
+
+def test_soft_faults_flagged_with_values_and_previews(sim: Path, first: dict):
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    by = _by_id(first["report"])
+    depth_bias = next(s for s, v in labels.items() if v["faults"] == ["depth_bias"])
+    got = by[depth_bias]
+    assert got["status"] == "flagged" and got["split"] is None
+    assert not got["checks"]["depth_fk.depth_primary"]["passed"]
+    assert got["checks"]["depth_fk.depth_primary"]["value"] > 0.02
+    clean = [s for s, v in labels.items() if not v["faults"]]
+    assert all(by[s]["checks"]["ee_projection.rgb_primary"]["passed"] for s in clean)
+    export = first["out"] / "export" / first["report"]["dataset"] / first["report"]["version"]
+    import csv
+
+    rows = list(csv.DictReader((export / "review_queue.csv").open()))
+    flagged = {e["episode_id"] for e in first["report"]["episodes"] if e["status"] == "flagged"}
+    assert {r["episode_id"] for r in rows} == flagged
+    row = next(r for r in rows if r["episode_id"] == depth_bias and r["check"] == "depth_fk.depth_primary")
+    assert float(row["value"]) > 0.02 and float(row["threshold"]) == 0.02
+    assert json.loads(row["accept_line"])["decision"] == "accept"
+    for r in rows:
+        if r["preview"]:
+            assert (export / r["preview"]).stat().st_size > 0
+
+
+def test_review_decisions_apply_without_recomputing(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    by = _by_id(first["report"])
+    flagged = sorted(s for s, e in by.items() if e["status"] == "flagged")
+    ok = sorted(s for s, e in by.items() if e["status"] == "ok")
+    assert flagged and ok
+    lines = [
+        json.dumps({"episode_id": flagged[0], "decision": "accept", "reviewer": "ana", "note": "depth ok by eye"}),
+        "{broken json",
+        json.dumps({"episode_id": ok[0], "decision": "reject", "reviewer": "bo", "note": "operator bumped the table"}),
+    ]
+    (raw / "reviews.jsonl").write_text("\n".join(lines) + "\n")
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    for stage in PER_EPISODE:
+        assert _counts(rep, stage)[0] == 0, stage
+    got = _by_id(rep)
+    assert got[flagged[0]]["status"] == "flagged" and got[flagged[0]]["split"] in ("train", "val", "test")
+    assert got[ok[0]]["status"] == "rejected" and got[ok[0]]["split"] is None
+    assert got[ok[0]]["reasons"][-1] == "review: rejected by reviewer bo: operator bumped the table"
+    assert any(
+        n.endswith(
+            "reviews.jsonl:2: not JSON (Expecting property name enclosed in double quotes); fix or delete the line"
+        )
+        for n in rep["notes"]
+    )
+    assert not (out / "processed" / f"{ok[0]}.h5").exists()
+    export = out / "export" / rep["dataset"] / rep["version"]
+    assert (export / "hdf5" / got[flagged[0]]["split"] / f"{flagged[0]}.h5").is_file()
+
+
+def test_consistency_threshold_edit_skips_alignment_and_kinematics(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg["consistency"]["depth_max_error_m"] = 0.05
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
+    rep = run_build(sim / "raw", sim / "calib", out, conf / "pipeline.yaml")
+    for stage in ("ingest", "validate", "align", "kinematics"):
+        assert _counts(rep, stage)[0] == 0, stage
+    n = _counts(first["report"], "consistency")[0]
+    assert _counts(rep, "consistency") == (n, 0)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    depth_bias = next(s for s, v in labels.items() if v["faults"] == ["depth_bias"])
+    assert _by_id(rep)[depth_bias]["checks"]["depth_fk.depth_primary"]["passed"] is True
