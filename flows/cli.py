@@ -55,6 +55,7 @@ def _simulate(args: argparse.Namespace) -> int:
 def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float | None = None) -> None:
     """The end-of-build table: outcomes with reasons, per-stage computed vs cached, wall time."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     con = Console(width=140)
@@ -65,7 +66,7 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
         failed = [n for n, c in e["checks"].items() if not c["passed"] and c.get("severity") != "warn"]
         why = e["reasons"][0] if e["reasons"] else "; ".join(e.get("warnings", []))
         head = f"[{', '.join(failed)}] " if len(failed) > 1 else ""
-        ep.add_row(e["episode_id"], e["status"], e["split"] or "-", (head + why)[:200])
+        ep.add_row(e["episode_id"], e["status"], e["split"] or "-", escape((head + why)[:200]))
     con.print(ep)
     st = Table(title="stages")
     for col in ("stage", "computed", "cached", "seconds"):
