@@ -19,11 +19,15 @@ from tasks import align as align_mod
 from tasks.calibration import index_calibrations, resolve_urdf
 from tasks.check_geometry import GeometryParams
 from tasks.check_projection import ProjectionParams
+from tasks.config import PipelineConfig
 from tasks.consistency import consistency_checks
 from tasks.kinematics import load_robot
+from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT
 from tasks.raw_format import read_raw_episode
 from tasks.simulate import SOFT_FAULTS, simulate
+from tasks.validate import validate
+from tasks.vocab import Check
 
 
 def flagged_checks(path: Path, calib_root: Path) -> tuple[list[str], dict[str, float | None]]:
@@ -41,7 +45,17 @@ def flagged_checks(path: Path, calib_root: Path) -> tuple[list[str], dict[str, f
     )
     robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
     res = consistency_checks(aligned, robot, c, projection=ProjectionParams(), geometry=GeometryParams())
-    return [k for k, v in res.checks.items() if not v.passed], {k: v.value for k, v in res.checks.items()}
+    checks = dict(res.checks)
+    cfg = PipelineConfig()
+    val = validate(
+        raw,
+        load_modality_spec(CONF_ROOT / "modalities.yaml"),
+        cfg.validation,
+        c.clock_offsets(),
+        ft_range=c.force_torque.range,
+    )
+    checks["causality"] = val.get(Check.CAUSALITY)
+    return [k for k, v in checks.items() if not v.passed], {k: v.value for k, v in checks.items()}
 
 
 def main() -> None:
@@ -67,7 +81,9 @@ def main() -> None:
             kind = truth["faults"][0] if truth["faults"] else "clean"
             hits[kind].append(bool(flags))
             values[kind].append(vals)
-    print(f"seeds {args.seeds}, image size {args.image_size}; checks: ee_projection.<camera>, depth_fk.<depth>")
+    print(
+        f"seeds {args.seeds}, image size {args.image_size}; checks: ee_projection.<camera>, depth_fk.<depth>, causality"
+    )
     for kind in [*SOFT_FAULTS, "clean"]:
         h = hits.get(kind, [])
         rate = sum(h) / len(h) if h else float("nan")

@@ -14,8 +14,19 @@ def test_bad_config_exits_2_with_key(tmp_path: Path, capsys):
     (tmp_path / "calib").mkdir()
     conf = tmp_path / "pipeline.yaml"
     conf.write_text("validation:\n  max_gap_periods: -1\n")
-    rc = main(["build", "--raw", str(tmp_path / "raw"), "--calib", str(tmp_path / "calib"), "--out",
-               str(tmp_path / "out"), "--config", str(conf)])
+    rc = main(
+        [
+            "build",
+            "--raw",
+            str(tmp_path / "raw"),
+            "--calib",
+            str(tmp_path / "calib"),
+            "--out",
+            str(tmp_path / "out"),
+            "--config",
+            str(conf),
+        ]
+    )
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert len(err.splitlines()) == 1

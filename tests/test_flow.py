@@ -248,7 +248,7 @@ def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_p
 def test_grasp_and_contact_match_simulator_truth(sim: Path, first: dict):
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     checked = 0
-    harmless = {"extrinsic_drift", "depth_bias", "joint_offset"}  # faults that leave gripper and FT timing alone
+    harmless = {"extrinsic_drift", "depth_bias", "joint_offset", "camera_clock"}  # gripper and FT timing intact
     for stem, truth in labels.items():
         if not set(truth["faults"]) <= harmless:
             continue
@@ -364,6 +364,8 @@ def test_soft_faults_flagged_with_values_and_previews(sim: Path, first: dict):
     assert got["status"] == "flagged" and got["split"] is None
     assert not got["checks"]["depth_fk.depth_primary"]["passed"]
     assert got["checks"]["depth_fk.depth_primary"]["value"] > 0.02
+    clock = by[next(s for s, v in labels.items() if v["faults"] == ["camera_clock"])]
+    assert clock["status"] == "flagged" and not clock["checks"]["causality"]["passed"]
     clean = [s for s, v in labels.items() if not v["faults"]]
     assert all(by[s]["checks"]["ee_projection.rgb_primary"]["passed"] for s in clean)
     export = first["out"] / "export" / first["report"]["dataset"] / first["report"]["version"]

@@ -43,7 +43,7 @@ NARRATION_VOCAB = (
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     out = tmp_path_factory.mktemp("clean")
-    return out, simulate(out, episodes=4, seed=SEED, image_size=SIZE)
+    return out, simulate(out, episodes=5, seed=SEED, image_size=SIZE)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def faulty(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
 def soft(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     # Same seed and size as ``clean``: every episode is the clean one's twin plus one soft fault.
     out = tmp_path_factory.mktemp("soft")
-    return out, simulate(out, episodes=4, seed=SEED, faults=list(SOFT_FAULTS), image_size=SIZE)
+    return out, simulate(out, episodes=5, seed=SEED, faults=list(SOFT_FAULTS), image_size=SIZE)
 
 
 @pytest.fixture(scope="module")
@@ -97,9 +97,7 @@ def hsv_cv(rgb: np.ndarray) -> np.ndarray:
     d = v - lo
     s = np.where(v > 0, 255.0 * d / np.maximum(v, 1e-9), 0.0)
     dd = np.maximum(d, 1e-9)
-    h = np.where(
-        v == r, 60 * (g - b) / dd, np.where(v == g, 120 + 60 * (b - r) / dd, 240 + 60 * (r - g) / dd)
-    )
+    h = np.where(v == r, 60 * (g - b) / dd, np.where(v == g, 120 + 60 * (b - r) / dd, 240 + 60 * (r - g) / dd))
     h = np.where(d == 0, 0.0, h) % 360.0
     return np.stack([h / 2.0, s, v], axis=-1)
 
@@ -191,7 +189,7 @@ def _arrays(out: Path, labels: dict[str, Any]) -> dict[str, np.ndarray]:
 
 def test_same_seed_same_content_different_seed_different(tmp_path: Path, clean) -> None:
     out, labels = clean
-    again = simulate(tmp_path / "again", episodes=4, seed=SEED, image_size=SIZE)
+    again = simulate(tmp_path / "again", episodes=5, seed=SEED, image_size=SIZE)
     assert again == labels
     a, b = _arrays(out, labels), _arrays(tmp_path / "again", again)
     assert a.keys() == b.keys()
@@ -208,11 +206,7 @@ def test_same_seed_same_content_different_seed_different(tmp_path: Path, clean) 
     assert (
         x.language_instruction != y.language_instruction
         or x.metadata["slots"] != y.metadata["slots"]
-        or (
-            not np.allclose(
-                x.observations["joint_positions"].data[-1], y.observations["joint_positions"].data[-1]
-            )
-        )
+        or (not np.allclose(x.observations["joint_positions"].data[-1], y.observations["joint_positions"].data[-1]))
     )
 
 
@@ -222,7 +216,7 @@ def test_same_seed_same_content_different_seed_different(tmp_path: Path, clean) 
 def test_layout_ids_and_labels(clean) -> None:
     out, labels = clean
     assert labels["seed"] == SEED and labels == json.loads((out / "labels.json").read_text())
-    assert len(labels["episodes"]) == 4 and len({e["rig_id"] for e in labels["episodes"].values()}) == 3
+    assert len(labels["episodes"]) == 5 and len({e["rig_id"] for e in labels["episodes"].values()}) == 3
     for stem, label in labels["episodes"].items():
         assert ID_PATTERN.match(stem) and ID_PATTERN.match(label["session_id"])
         assert _path(out, stem, label).is_file()
@@ -240,16 +234,12 @@ def test_clean_episodes_follow_the_contract(clean) -> None:
             assert f.attrs["format"] == RAW_FORMAT
         assert ep.episode_id == stem and ep.language_instruction
         meta = ep.metadata
-        assert (
-            set(META_REQUIRED) <= set(meta) and meta["robot"] == "panda" and meta["rig_id"] == label["rig_id"]
-        )
+        assert set(META_REQUIRED) <= set(meta) and meta["robot"] == "panda" and meta["rig_id"] == label["rig_id"]
         assert {"template_id", "slots", "task_variant", "session_id"} <= set(meta)
         assert all(w in ep.language_instruction for w in meta["slots"].values())
         assert meta["recorded_at"].endswith("Z") and isinstance(meta["success"], bool)
         obs = ep.observations
-        assert {"rgb_primary", "joint_positions", "joint_velocities", "gripper_width", "force_torque"} <= set(
-            obs
-        )
+        assert {"rgb_primary", "joint_positions", "joint_velocities", "gripper_width", "force_torque"} <= set(obs)
         assert set(ep.actions) == {"joint_positions_cmd", "gripper_cmd"}
         cal = _calib(out, label)
         side = cal.cameras["rgb_primary"].width
@@ -264,15 +254,9 @@ def test_clean_episodes_follow_the_contract(clean) -> None:
             s = obs.get(name) or ep.actions[name]
             assert s.data.dtype == np.float64 and s.data.shape[1:] == (7,)
             assert s.attrs["names"] == [f"panda_joint{i}" for i in range(1, 8)]
-        assert (
-            obs["joint_positions"].attrs["units"] == "rad"
-            and obs["joint_velocities"].attrs["units"] == "rad/s"
-        )
+        assert obs["joint_positions"].attrs["units"] == "rad" and obs["joint_velocities"].attrs["units"] == "rad/s"
         assert obs["gripper_width"].data.shape[1:] == (1,) and obs["force_torque"].data.shape[1:] == (6,)
-        assert (
-            obs["force_torque"].attrs["rate_hz"] == 1000.0
-            and obs["joint_positions"].attrs["rate_hz"] == 100.0
-        )
+        assert obs["force_torque"].attrs["rate_hz"] == 1000.0 and obs["joint_positions"].attrs["rate_hz"] == 100.0
         assert set(np.unique(ep.actions["gripper_cmd"].data)) == {0.0, 1.0}
         assert ep.actions["gripper_cmd"].attrs["rate_hz"] == 10.0
         for cam in ("rgb_primary", "rgb_wrist"):
@@ -294,9 +278,7 @@ def test_clean_episodes_follow_the_contract(clean) -> None:
         first = min(int(s.timestamps_ns.min()) for s in obs.values())
         assert 0 <= first - rec_ns < 10**9
     assert seen_wrist, "the fixture should include an episode with a wrist camera"
-    encodings = {
-        _read(out, s, labels).observations["rgb_primary"].attrs["encoding"] for s in labels["episodes"]
-    }
+    encodings = {_read(out, s, labels).observations["rgb_primary"].attrs["encoding"] for s in labels["episodes"]}
     assert {"raw", "png"} <= encodings
 
 
@@ -429,9 +411,7 @@ def test_motion_is_plausible(clean, robot) -> None:
         assert 5.0 <= label["duration_s"] <= 8.5
         width = ep.observations["gripper_width"].data[:, 0]
         size = label["object"]["size_m"]
-        assert width.max() == pytest.approx(0.08, abs=5e-4) and width.min() == pytest.approx(
-            size[1], abs=2e-3
-        )
+        assert width.max() == pytest.approx(0.08, abs=5e-4) and width.min() == pytest.approx(size[1], abs=2e-3)
         # The object is placed at FK of the grasp: its bottom rests on the table there.
         tcp = robot.frame_poses(np.asarray(label["q_grasp"])[None])[0]
         assert tcp[2, 3] == pytest.approx(size[2] / 2, abs=1e-3)
@@ -475,10 +455,7 @@ def test_annotations(clean) -> None:
     for stem, label in labels["episodes"].items():
         slots = label["slots"]
         vocab = {t.format(**slots) for t in NARRATION_VOCAB}
-        rows = [
-            json.loads(x)
-            for x in (out / "raw/annotations/narrations" / f"{stem}.jsonl").read_text().splitlines()
-        ]
+        rows = [json.loads(x) for x in (out / "raw/annotations/narrations" / f"{stem}.jsonl").read_text().splitlines()]
         assert rows and {r["text"] for r in rows} == vocab
         assert 1 <= len({r["annotator_id"] for r in rows}) <= 2
         for r in rows:
@@ -486,10 +463,7 @@ def test_annotations(clean) -> None:
             assert r["end_s"] < label["duration_s"] + 1.0
         reach = [r for r in rows if r["text"] == NARRATION_VOCAB[0].format(**slots)]
         assert all(abs(r["start_s"] - label["phases_s"]["reach"][0]) < 0.5 for r in reach)
-        caps = [
-            json.loads(x)
-            for x in (out / "raw/annotations/captions" / f"{stem}.jsonl").read_text().splitlines()
-        ]
+        caps = [json.loads(x) for x in (out / "raw/annotations/captions" / f"{stem}.jsonl").read_text().splitlines()]
         assert len(caps) >= 5 and np.allclose(np.diff([c["t_s"] for c in caps]), 1.0)
         assert all({"model", "t_s", "text"} <= set(c) and 0 < c["confidence"] <= 1 for c in caps)
 
@@ -570,21 +544,28 @@ def test_soft_faults_are_what_the_labels_say(clean, soft, robot) -> None:
     assert abs(int(np.argmin(errs)) - label["soft"]["ft_lag"]["lag_ms"]) <= 2  # 1 kHz: samples = ms
 
     ref, bad, c_label, label = _twins(clean, soft, "extrinsic_drift")
-    np.testing.assert_array_equal(
-        bad.observations["joint_positions"].data, ref.observations["joint_positions"].data
-    )
+    np.testing.assert_array_equal(bad.observations["joint_positions"].data, ref.observations["joint_positions"].data)
     cal = _calib(clean[0], c_label)
 
     def centroids(ep: RawEpisode) -> np.ndarray:
         mask = _in_range(ep.observations["rgb_primary"].data, cal)  # (F, H, W)
         v, u = np.mgrid[0 : mask.shape[1], 0 : mask.shape[2]]
         n = np.maximum(mask.sum(axis=(1, 2)), 1)
-        return np.stack([(mask * u).sum(axis=(1, 2)) / n, (mask * v).sum(axis=(1, 2)) / n], 1), mask.any(
-            axis=(1, 2)
-        )
+        return np.stack([(mask * u).sum(axis=(1, 2)) / n, (mask * v).sum(axis=(1, 2)) / n], 1), mask.any(axis=(1, 2))
 
     (c_ref, seen_ref), (c_bad, seen_bad) = centroids(ref), centroids(bad)
     both = seen_ref & seen_bad
     shift = np.median(np.linalg.norm(c_bad[both] - c_ref[both], axis=1))
     assert shift > 1.0 and label["soft"]["extrinsic_drift"]["workspace_view_angle_deg"] >= 2.0
     assert shift == pytest.approx(label["soft"]["extrinsic_drift"]["workspace_shift_px"], rel=0.6)
+
+
+def test_camera_clock_fault_shifts_only_the_rgbd_device_clock(clean, soft) -> None:
+    ref, bad, _, label = _twins(clean, soft, "camera_clock")
+    for key in ("rgb_primary", "depth_primary"):
+        np.testing.assert_array_equal(
+            bad.observations[key].device_timestamps_ns - ref.observations[key].device_timestamps_ns, 80_000_000
+        )
+        np.testing.assert_array_equal(bad.observations[key].timestamps_ns, ref.observations[key].timestamps_ns)
+    np.testing.assert_array_equal(bad.observations["joint_positions"].data, ref.observations["joint_positions"].data)
+    assert label["soft"]["camera_clock"]["future_check"] == "causality"

@@ -33,6 +33,7 @@ FAULTS: dict[str, str] = {
     "ft_lag": "force-torque samples lag the true events by 60 ms",
     "depth_bias": "depth_primary reads 3 cm too far",
     "joint_offset": "a 0.05 rad encoder offset on one joint of the recorded joint_positions",
+    "camera_clock": "the RGB-D camera's device clock was reset after calibration: its stamps map 80 ms late",
 }
 #: Hard fault -> the report check expected to reject it.
 HARD_FAULTS: dict[str, str] = {
@@ -44,14 +45,16 @@ HARD_FAULTS: dict[str, str] = {
     "timestamp_gap": Check.LONGEST_GAP.value,
     "bad_id": Check.EPISODE_ID.value,
 }
-#: Soft fault -> the (future) consistency check that should flag it.
+#: Soft fault -> the check that should flag it (consistency checks, and validation's causality).
 SOFT_FAULTS: dict[str, str] = {
-    "extrinsic_drift": "marker_reprojection",
-    "ft_lag": "ft_gripper_sync",
-    "depth_bias": "depth_table_plane",
-    "joint_offset": "marker_reprojection",
+    "extrinsic_drift": Check.EE_PROJECTION.value,
+    "ft_lag": Check.FORCE_CONTACT_LAG.value,
+    "depth_bias": Check.DEPTH_FK.value,
+    "joint_offset": Check.EE_PROJECTION.value,
+    "camera_clock": Check.CAUSALITY.value,
 }
-NEEDS_DEPTH = ("depth_bias",)
+#: Faults that need an RGB-D rig (depth, and an rgb_primary with a device clock: rig-a and rig-b).
+NEEDS_DEPTH = ("depth_bias", "camera_clock")
 BAD_ID = "../../etc/bad id"
 WORKSPACE_POINT = (0.5, 0.0, 0.05)  # where drift is measured: the middle of the pick-and-place area
 
@@ -209,6 +212,11 @@ def apply_fault(
         data = np.where(s.data > 0, np.minimum(s.data.astype(np.int64) + bias_units, 65535), 0).astype(np.uint16)
         _replace(obs, "depth_primary", data=data)
         return {"bias_m": 0.03}
+    if name == "camera_clock":
+        for key in ("rgb_primary", "depth_primary"):
+            s = obs[key]
+            _replace(obs, key, device_timestamps_ns=s.device_timestamps_ns + 80_000_000)
+        return {"streams": ["rgb_primary", "depth_primary"], "clock_error_ms": 80.0}
     if name == "joint_offset":
         joint = int(rng.choice([0, 1, 3]))
         data = obs["joint_positions"].data.copy()
