@@ -17,10 +17,9 @@ from pathlib import Path
 
 from tasks import align as align_mod
 from tasks.calibration import index_calibrations, resolve_urdf
-from tasks.check_geometry import GeometryParams
-from tasks.check_projection import ProjectionParams
 from tasks.config import PipelineConfig
 from tasks.consistency import consistency_checks
+from tasks.consistency import params as consistency_params
 from tasks.kinematics import load_robot
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT
@@ -30,7 +29,7 @@ from tasks.validate import validate
 from tasks.vocab import Check
 
 
-def flagged_checks(path: Path, calib_root: Path) -> tuple[list[str], dict[str, float | None]]:
+def flagged_checks(path: Path, calib_root: Path, cfg: PipelineConfig) -> tuple[list[str], dict[str, float | None]]:
     raw = read_raw_episode(path)
     when = datetime.fromisoformat(raw.metadata["recorded_at"].replace("Z", "+00:00"))
     c = index_calibrations(calib_root).resolve(raw.metadata["rig_id"], when).calib
@@ -44,9 +43,9 @@ def flagged_checks(path: Path, calib_root: Path) -> tuple[list[str], dict[str, f
         ft_zero_offset=c.force_torque.zero_offset,
     )
     robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
-    res = consistency_checks(aligned, robot, c, projection=ProjectionParams(), geometry=GeometryParams())
+    projection, geometry = consistency_params(cfg.consistency)
+    res = consistency_checks(aligned, robot, c, projection=projection, geometry=geometry)
     checks = dict(res.checks)
-    cfg = PipelineConfig()
     val = validate(
         raw,
         load_modality_spec(CONF_ROOT / "modalities.yaml"),
@@ -63,7 +62,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--projection-frac", type=float, help="override consistency.projection_max_median_frac")
     args = ap.parse_args()
+    cfg = PipelineConfig()
+    if args.projection_frac is not None:
+        over = {**cfg.consistency.model_dump(), "projection_max_median_frac": args.projection_frac}
+        cfg = cfg.model_copy(update={"consistency": type(cfg.consistency)(**over)})
     faults = ",".join(SOFT_FAULTS)
     hits: dict[str, list[bool]] = defaultdict(list)
     values: dict[str, list[dict]] = defaultdict(list)
@@ -77,12 +81,14 @@ def main() -> None:
             lab = simulate(sub, episodes=per_round, seed=1000 * seed + r, faults=faults, image_size=args.image_size)
             labels["episodes"].update({(sub, k): v for k, v in lab["episodes"].items()})
         for (sub, stem), truth in labels["episodes"].items():
-            flags, vals = flagged_checks(next((sub / "raw").rglob(f"{stem}.h5")), sub / "calib")
+            flags, vals = flagged_checks(next((sub / "raw").rglob(f"{stem}.h5")), sub / "calib", cfg)
             kind = truth["faults"][0] if truth["faults"] else "clean"
             hits[kind].append(bool(flags))
             values[kind].append(vals)
+    frac = cfg.consistency.projection_max_median_frac
     print(
-        f"seeds {args.seeds}, image size {args.image_size}; checks: ee_projection.<camera>, depth_fk.<depth>, causality"
+        f"seeds {args.seeds}, image size {args.image_size}, projection limit {frac:.3f} of the diagonal; "
+        "checks: ee_projection.<camera>, depth_fk.<depth>, causality"
     )
     for kind in [*SOFT_FAULTS, "clean"]:
         h = hits.get(kind, [])

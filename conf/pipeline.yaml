@@ -41,7 +41,8 @@ features:
   idle_angular_radps: 0.05
 
 consistency:                     # failed checks flag the episode for review (review_queue.csv, reviews.jsonl)
-  projection_max_median_frac: 0.03     # EE projection: median marker error, share of the image diagonal
+  projection_max_median_frac: 0.015    # EE projection: median marker error, share of the image diagonal
+                                       # (clean sim ~0.3%, reference rig 0.9%, 2-4 cm camera bumps >= 2%)
   projection_within_tol_frac: 0.02
   projection_min_visible_frames: 5
   marker_min_pixels: 6

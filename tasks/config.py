@@ -103,7 +103,7 @@ class ConsistencyConfig(_Strict):
     """Cross-modal consistency thresholds. A failed check flags the episode for review (never rejects)."""
 
     projection_max_median_frac: float = Field(
-        0.03, gt=0, description="EE projection: median marker error allowed, as a share of the image diagonal"
+        0.015, gt=0, description="EE projection: median marker error allowed, as a share of the image diagonal"
     )
     projection_within_tol_frac: float = Field(0.02, gt=0, description="a frame is within tolerance below this share")
     projection_min_visible_frames: int = Field(5, ge=1, description="fewer usable frames: the check does not run")

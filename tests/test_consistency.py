@@ -9,9 +9,8 @@ import pytest
 
 from tasks import align as align_mod
 from tasks.calibration import index_calibrations, resolve_urdf
-from tasks.check_geometry import GeometryParams
-from tasks.check_projection import ProjectionParams
-from tasks.consistency import consistency_checks
+from tasks.config import ConsistencyConfig
+from tasks.consistency import consistency_checks, params
 from tasks.kinematics import load_robot
 from tasks.paths import CONF_ROOT
 from tasks.raw_format import read_raw_episode
@@ -31,7 +30,8 @@ def _checks(path: Path, calib_root: Path):
         ft_zero_offset=c.force_torque.zero_offset,
     )
     robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
-    return consistency_checks(aligned, robot, c, projection=ProjectionParams(), geometry=GeometryParams()).checks
+    projection, geometry = params(ConsistencyConfig())  # the shipped defaults
+    return consistency_checks(aligned, robot, c, projection=projection, geometry=geometry).checks
 
 
 def test_reference_rig_is_consistent(reference_rig: Path):
