@@ -12,37 +12,22 @@ from __future__ import annotations
 import argparse
 import tempfile
 from collections import defaultdict
-from datetime import datetime
 from pathlib import Path
 
-from tasks import align as align_mod
-from tasks.calibration import index_calibrations, resolve_urdf
 from tasks.config import PipelineConfig
 from tasks.consistency import consistency_checks
 from tasks.consistency import params as consistency_params
-from tasks.kinematics import load_robot
 from tasks.modality_spec import load_modality_spec
+from tasks.offline import prepare
 from tasks.paths import CONF_ROOT
-from tasks.raw_format import read_raw_episode
 from tasks.simulate import SOFT_FAULTS, simulate
 from tasks.validate import validate
 from tasks.vocab import Check
 
 
 def flagged_checks(path: Path, calib_root: Path, cfg: PipelineConfig) -> tuple[list[str], dict[str, float | None]]:
-    raw = read_raw_episode(path)
-    when = datetime.fromisoformat(raw.metadata["recorded_at"].replace("Z", "+00:00"))
-    c = index_calibrations(calib_root).resolve(raw.metadata["rig_id"], when).calib
-    aligned = align_mod.align(
-        raw,
-        c.clock_offsets(),
-        control_hz=10,
-        required=("rgb_primary", "joint_positions", "gripper_width"),
-        max_staleness_periods=4,
-        depth_scales=c.depth_scales(),
-        ft_zero_offset=c.force_torque.zero_offset,
-    )
-    robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
+    p = prepare(path, calib_root, cfg)
+    raw, c, aligned, robot = p.raw, p.calib, p.aligned, p.robot
     projection, geometry = consistency_params(cfg.consistency)
     res = consistency_checks(aligned, robot, c, projection=projection, geometry=geometry)
     checks = dict(res.checks)

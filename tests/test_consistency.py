@@ -2,36 +2,19 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from pathlib import Path
 
 import pytest
 
-from tasks import align as align_mod
-from tasks.calibration import index_calibrations, resolve_urdf
 from tasks.config import ConsistencyConfig
 from tasks.consistency import consistency_checks, params
-from tasks.kinematics import load_robot
-from tasks.paths import CONF_ROOT
-from tasks.raw_format import read_raw_episode
+from tasks.offline import prepare
 
 
 def _checks(path: Path, calib_root: Path):
-    raw = read_raw_episode(path)
-    when = datetime.fromisoformat(raw.metadata["recorded_at"].replace("Z", "+00:00"))
-    c = index_calibrations(calib_root).resolve(raw.metadata["rig_id"], when).calib
-    aligned = align_mod.align(
-        raw,
-        c.clock_offsets(),
-        control_hz=10,
-        required=("rgb_primary", "joint_positions", "gripper_width"),
-        max_staleness_periods=4,
-        depth_scales=c.depth_scales(),
-        ft_zero_offset=c.force_torque.zero_offset,
-    )
-    robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
+    p = prepare(path, calib_root)
     projection, geometry = params(ConsistencyConfig())  # the shipped defaults
-    return consistency_checks(aligned, robot, c, projection=projection, geometry=geometry).checks
+    return consistency_checks(p.aligned, p.robot, p.calib, projection=projection, geometry=geometry).checks
 
 
 def test_reference_rig_is_consistent(reference_rig: Path):
