@@ -10,16 +10,12 @@ from __future__ import annotations
 import statistics
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
-from tasks import align as align_mod
 from tasks import derive as derive_mod
-from tasks.calibration import index_calibrations, resolve_urdf
 from tasks.config import PipelineConfig
-from tasks.kinematics import load_robot
-from tasks.paths import CONF_ROOT, PROJECT_ROOT
-from tasks.raw_format import read_raw_episode
+from tasks.offline import align_with, prepare
+from tasks.paths import PROJECT_ROOT
 
 REF = PROJECT_ROOT.parent / "shared" / "data" / "reference-rig-sample"
 
@@ -42,32 +38,16 @@ def main() -> None:
         work = Path(tempfile.mkdtemp())
         simulate(work, episodes=1, seed=0, image_size=256)
         raw_root, calib_root = work / "raw", work / "calib"
-    ix = index_calibrations(calib_root)
     for path in sorted(raw_root.glob("*/*.h5")):
-        bench_episode(path, ix, calib_root)
+        bench_episode(path, calib_root)
 
 
-def bench_episode(path: Path, ix, calib_root: Path) -> None:
+def bench_episode(path: Path, calib_root: Path) -> None:
     cfg = PipelineConfig()
-    raw = read_raw_episode(path)
-    when = datetime.fromisoformat(raw.metadata["recorded_at"].replace("Z", "+00:00"))
-    c = ix.resolve(raw.metadata["rig_id"], when).calib
-
-    def do_align():
-        return align_mod.align(
-            raw,
-            c.clock_offsets(),
-            control_hz=cfg.alignment.control_hz,
-            required=("rgb_primary", "joint_positions", "gripper_width"),
-            max_staleness_periods=cfg.alignment.max_staleness_periods,
-            depth_scales=c.depth_scales(),
-            ft_zero_offset=c.force_torque.zero_offset if c.force_torque else None,
-        )
-
-    aligned = do_align()
-    robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
+    p = prepare(path, calib_root, cfg)
+    aligned, robot = p.aligned, p.robot
     q = aligned.observations["joint_positions"].data
-    t_align = _median_seconds(do_align)
+    t_align = _median_seconds(lambda: align_with(p.raw, p.calib, cfg))
     t_fk = _median_seconds(lambda: robot.fk(q))
     t_stage = _median_seconds(
         lambda: derive_mod.derive(aligned, robot, kin=cfg.kinematics, features=cfg.features, max_gripper_width=0.08)

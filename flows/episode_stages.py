@@ -168,7 +168,7 @@ def validate(rec: Record, ctx: BuildContext) -> Record:
         )
         return {}, {
             "status": result.status.value,
-            "checks": {c.name.value: c.to_json() for c in result.checks},
+            "checks": result.checks_json(),
             "reasons": result.reasons(),
             "metrics": result.metrics,
         }

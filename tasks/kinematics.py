@@ -81,11 +81,9 @@ class RobotModel:
 
 def continuous_quaternions(quat: np.ndarray) -> np.ndarray:
     """Flip signs so consecutive quaternions have a non-negative dot product (no jumps)."""
-    out = quat.copy()  # (T, 4)
-    for t in range(1, out.shape[0]):
-        if np.dot(out[t], out[t - 1]) < 0:
-            out[t] = -out[t]
-    return out
+    # flipping step t-1 flips the sign of its dot with step t, so the signs needed are a running product
+    flip = np.where(np.einsum("ij,ij->i", quat[1:], quat[:-1]) < 0, -1.0, 1.0)  # (T-1,)
+    return quat * np.concatenate([[1.0], np.cumprod(flip)])[:, None]  # (T, 4)
 
 
 @lru_cache(maxsize=16)

@@ -30,20 +30,25 @@ class Prepared:
     robot: RobotModel
 
 
+def align_with(raw: RawEpisode, calib: Calibration, cfg: PipelineConfig) -> AlignedEpisode:
+    """Align as the build does: the calibration's clock offsets, depth scales and FT zero offset."""
+    return align_mod.align(
+        raw,
+        calib.clock_offsets(),
+        control_hz=cfg.alignment.control_hz,
+        required=load_modality_spec(CONF_ROOT / cfg.modalities).required,
+        max_staleness_periods=cfg.alignment.max_staleness_periods,
+        depth_scales=calib.depth_scales(),
+        ft_zero_offset=calib.force_torque.zero_offset if calib.force_torque else None,
+    )
+
+
 def prepare(path: Path, calib_root: Path, cfg: PipelineConfig | None = None) -> Prepared:
     """Read, resolve the calibration by rig and recorded_at, align with the shipped settings."""
     cfg = cfg or PipelineConfig()
     raw = read_raw_episode(path)
     when = datetime.fromisoformat(str(raw.metadata["recorded_at"]).replace("Z", "+00:00"))
     c = index_calibrations(calib_root).resolve(str(raw.metadata["rig_id"]), when).calib
-    aligned = align_mod.align(
-        raw,
-        c.clock_offsets(),
-        control_hz=cfg.alignment.control_hz,
-        required=load_modality_spec(CONF_ROOT / cfg.modalities).required,
-        max_staleness_periods=cfg.alignment.max_staleness_periods,
-        depth_scales=c.depth_scales(),
-        ft_zero_offset=c.force_torque.zero_offset if c.force_torque else None,
-    )
+    aligned = align_with(raw, c, cfg)
     robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
     return Prepared(raw=raw, calib=c, aligned=aligned, robot=robot)
