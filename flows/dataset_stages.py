@@ -21,17 +21,16 @@ from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
 from tasks.reviews import apply_reviews, exportable, parse_reviews
-from tasks.vocab import Check, Stage, Status
+from tasks.vocab import CONSISTENCY_CHECKS, Check, Stage, Status
 
-CONSISTENCY_CHECKS = {
-    c.value
-    for c in (
-        Check.EE_PROJECTION,
-        Check.DEPTH_FK,
-        Check.FORCE_CONTACT_LAG,
-        Check.JOINT_EE_VELOCITY,
-        Check.CAMERA_ACTION_LAG,
-    )
+#: Metrics shipped beside each consistency check's value in the export's episode metadata.
+EXPORTED_METRICS = {
+    Check.CAMERA_ACTION_LAG.value: ("lag_s", "lag_steps", "robot_lag_s", "camera_delay_s"),
+    Check.FORCE_CONTACT_LAG.value: ("lag_s", "correlation"),
+    Check.JOINT_OFFSET.value: ("joint", "offset_rad", "explained_px", "camera_latency_s"),
+    Check.JOINT_EE_VELOCITY.value: ("gain", "cosine"),
+    Check.EE_PROJECTION.value: ("median_error_px", "fraction_within_tol"),
+    Check.DEPTH_FK.value: ("median_m", "p90_m"),
 }
 PLACEHOLDER_NOTE = (
     "splits are a PLACEHOLDER (stable hash of the episode id, not stratified); "
@@ -62,11 +61,7 @@ def _export_episodes(
             "ee_frame": r["robot"]["ee_frame"],
             "action_sources": r["derived"]["sources"],
             "quality": r["derived"]["quality"],
-            "consistency": {
-                n: {k: c[k] for k in ("passed", "value", "threshold")}
-                for n, c in r["checks"].items()
-                if n.split(".")[0] in CONSISTENCY_CHECKS
-            },
+            "consistency": consistency_metadata(r),
             "review": r.get("review"),
         }
         key = stage_key(
@@ -96,6 +91,19 @@ def _export_episodes(
         counts["cached" if cached else "computed"] += 1
         publish_link(ctx.cache.dir(Stage.EXPORT_HDF5.value, key) / f"{eid}.h5", staging / "hdf5" / split / f"{eid}.h5")
     return {**counts, "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def consistency_metadata(rec: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per consistency check of an episode: verdict, value, threshold and its key metrics."""
+    metrics = rec.get("consistency", {})
+    out = {}
+    for name, c in rec["checks"].items():
+        check = name.split(".")[0]
+        if check not in CONSISTENCY_CHECKS:
+            continue
+        extra = {k: metrics.get(name, {}).get(k) for k in EXPORTED_METRICS.get(check, ())}
+        out[name] = {**{k: c[k] for k in ("passed", "value", "threshold")}, **extra}
+    return out
 
 
 def _copy_assets(records: list[dict[str, Any]], ctx: BuildContext, staging: Path) -> None:

@@ -300,6 +300,10 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
         "cameras": {n: c.model_dump(mode="json") for n, c in calib.cameras.items()},
         "gripper_marker": calib.gripper_marker.model_dump(mode="json") if calib.gripper_marker else None,
     }
+    robot_conf, _ = ctx.robot_conf(str(rec["metadata"]["robot"]))
+    max_width = float(robot_conf.get("gripper", {}).get("max_width", 0.08))
+    calib_slice["force_torque"] = calib.force_torque.model_dump(mode="json") if calib.force_torque else None
+    # the kinematics key covers the URDF, the robot conf and the features slice the checks use
     inputs = {"align": _key_of(rec, Stage.ALIGN), "kinematics": _key_of(rec, Stage.KINEMATICS), "calib": calib_slice}
     key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
 
@@ -308,8 +312,8 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
         names = attrs.get("joint_positions", {}).get("names")
         urdf = resolve_urdf(ctx.calib_root, ctx.conf_root, calib.robot.urdf)
         robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
-        projection, geometry = consistency_mod.params(ctx.cfg.consistency)
-        result = consistency_mod.consistency_checks(aligned, robot, calib, projection=projection, geometry=geometry)
+        p = consistency_mod.params(ctx.cfg.consistency, ctx.cfg.features, max_width)
+        result = consistency_mod.consistency_checks(aligned, robot, calib, p)
         outputs = {}
         for name, img in result.previews.items():
             outputs[f"preview:{name}"] = f"{name}.png"

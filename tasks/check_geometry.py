@@ -38,8 +38,10 @@ class GeometryParams:
     """Limits of the geometry checks.
 
     Attributes:
-        max_velocity_rel_error: Median relative error ``|J qd - v_obs| / |v_obs|`` allowed.
-        min_speed_mps: Steps with an observed ee speed below this are excluded (relative error is noise there).
+        max_velocity_rel_error: Largest ``|gain - 1|``, the gain being the least-squares fit of the observed
+            velocity as ``gain * J qd`` over the moving steps (noise averages out of it; a scale, units
+            or link-length error does not).
+        min_speed_mps: Steps where ``J qd`` is slower than this are left out.
         max_depth_error_m: Median distance allowed between the FK point and the depth surface.
         depth_radius_px: Half-size of the pixel neighbourhood that must mostly hold depth for a frame to count.
         min_depth_frames: Fewest usable frames the depth check needs before it says anything.
@@ -87,6 +89,9 @@ def joint_ee_velocity_check(
     qd: np.ndarray,
     observed_linear_velocity: np.ndarray,
     params: GeometryParams,
+    *,
+    point_in_ee: np.ndarray | None = None,
+    source: str = "observed",
 ) -> tuple[CheckResult, dict[str, Any]]:
     """Compare ``J(q) qd`` with an independently observed ee linear velocity.
 
@@ -97,37 +102,66 @@ def joint_ee_velocity_check(
         observed_linear_velocity: (T, 3) ee linear velocity in the base frame, m/s (e.g. the rig's own
             ee stream, or a tracked marker differentiated); NaN rows are skipped.
         params: Limits.
+        point_in_ee: (3,) compare the velocity of this point fixed to the ee (e.g. the marker centre),
+            ``v + w x (R p)``, instead of the ee frame origin's.
+        source: What observed the velocity, for the detail.
 
     Returns:
-        The check result (value: median relative error over usable steps) and JSON-able metrics.
+        The check result (value: ``|gain - 1|``) and JSON-able metrics: ``gain``, ``cosine`` (of the
+        stacked velocities), per-step relative error median and p90, steps used.
     """
     v_obs = np.asarray(observed_linear_velocity, dtype=float)  # (T, 3)
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if v_obs.shape != (q.shape[0], 3):
         raise ValueError(f"observed_linear_velocity {v_obs.shape} must be ({q.shape[0]}, 3)")
-    v_j = ee_velocity_from_joints(robot, q, qd)[:, :3]  # (T, 3)
-    speed = np.linalg.norm(v_obs, axis=1)  # (T,)
+    twist = ee_velocity_from_joints(robot, q, qd)  # (T, 6)
+    v_j = twist[:, :3]  # (T, 3)
+    if point_in_ee is not None:
+        R = robot.frame_poses(q)[:, :3, :3]  # (T, 3, 3)
+        v_j = v_j + np.cross(twist[:, 3:], R @ np.asarray(point_in_ee, dtype=float))  # (T, 3)
+    model_speed = np.linalg.norm(v_j, axis=1)  # (T,) selecting on it keeps observation noise out of the choice
     finite = np.isfinite(v_j).all(axis=1) & np.isfinite(v_obs).all(axis=1)
-    usable = finite & (speed >= params.min_speed_mps)
+    usable = finite & (model_speed >= params.min_speed_mps)
     n = int(usable.sum())
-    metrics: dict[str, Any] = {"steps_total": int(q.shape[0]), "steps_used": n, "median": None, "p90": None}
+    metrics: dict[str, Any] = {
+        "source": source,
+        "steps_total": int(q.shape[0]),
+        "steps_used": n,
+        "gain": None,
+        "cosine": None,
+        "median_step_rel_error": None,
+        "p90_step_rel_error": None,
+    }
     name, sev, thr = Check.JOINT_EE_VELOCITY, Severity.FLAG, params.max_velocity_rel_error
     if n < MIN_VELOCITY_STEPS:
         detail = (
-            f"not run: {n} steps with observed ee speed >= {fmt(params.min_speed_mps)} m/s (needs {MIN_VELOCITY_STEPS})"
+            f"{source}: not run: {n} steps with J(q) qd speed >= {fmt(params.min_speed_mps)} m/s "
+            f"(needs {MIN_VELOCITY_STEPS})"
         )
         return CheckResult(name, True, None, thr, sev, detail), metrics
-    rel = np.linalg.norm(v_j[usable] - v_obs[usable], axis=1) / speed[usable]  # (n,)
-    median, p90 = float(np.median(rel)), float(np.percentile(rel, 90))
-    metrics.update(median=median, p90=p90)
-    passed = median <= thr
-    detail = f"median relative error {fmt(median)} (p90 {fmt(p90)}) over {n}/{q.shape[0]} moving steps"
+    vj, vo = v_j[usable], v_obs[usable]  # (n, 3) each
+    gain = float(np.sum(vj * vo) / np.sum(vj * vj))  # least-squares v_obs ~ gain * J qd
+    cosine = float(np.sum(vj * vo) / np.sqrt(np.sum(vj * vj) * np.sum(vo * vo)))
+    rel = np.linalg.norm(vj - vo, axis=1) / np.maximum(np.linalg.norm(vo, axis=1), 1e-12)  # (n,)
+    value = abs(gain - 1.0)
+    metrics.update(
+        gain=gain,
+        cosine=cosine,
+        median_step_rel_error=float(np.median(rel)),
+        p90_step_rel_error=float(np.percentile(rel, 90)),
+    )
+    passed = value <= thr
+    detail = (
+        f"{source}: the observed motion is {fmt(gain)} x J(q) qd (least squares over {n}/{q.shape[0]} moving "
+        f"steps; relative error {fmt(value)}, direction cosine {fmt(cosine)}, per-step median error "
+        f"{fmt(metrics['median_step_rel_error'])})"
+    )
     if not passed:
         detail += (
             "; J(q) qd disagrees with the observed ee velocity: check the URDF / ee frame (FK bug), "
             "joint-encoder offsets or the joint-velocity units"
         )
-    return CheckResult(name, passed, median, thr, sev, detail), metrics
+    return CheckResult(name, passed, value, thr, sev, detail), metrics
 
 
 def project_point(K: np.ndarray, p_cam: np.ndarray) -> tuple[float, float] | None:
@@ -186,6 +220,55 @@ def depth_at_projection(
     )
     _, _, d2 = o3d.geometry.KDTreeFlann(cloud).search_knn_vector_3d(np.asarray(p_cam, dtype=float), 1)
     return abs(math.sqrt(d2[0]) - surface_offset_m), "ok"
+
+
+def marker_track_from_depth(
+    seen_uv: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_base_camera: np.ndarray,
+    params: GeometryParams,
+    *,
+    surface_offset_m: float = 0.0,
+) -> np.ndarray:
+    """The seen marker's centre in the base frame, from its pixel and the depth there (no FK involved).
+
+    The depth at the marker is the median of the valid pixels within ``depth_radius_px`` (at least
+    half of them must be valid); the seen surface is ``surface_offset_m`` in front of the centre
+    along the ray (a marker sphere's radius). Pinhole back-projection with ``K``.
+
+    Args:
+        seen_uv: (F, 2) marker centroids in pixels, NaN where not seen.
+        depth: (F, H, W) depth aligned to that camera, m, 0 = hole.
+        K: (3, 3) intrinsics.
+        T_base_camera: (4, 4) camera pose.
+        params: ``depth_radius_px``.
+        surface_offset_m: Marker radius.
+
+    Returns:
+        (F, 3) base-frame points, NaN rows where the marker or its depth is missing.
+    """
+    seen = np.asarray(seen_uv, dtype=float)  # (F, 2)
+    K = np.asarray(K, dtype=float)
+    out = np.full((seen.shape[0], 3), np.nan)  # (F, 3)
+    H, W = depth.shape[1:3]
+    r = params.depth_radius_px
+    Kinv = np.linalg.inv(K)
+    for t in range(seen.shape[0]):
+        if not np.isfinite(seen[t]).all():
+            continue
+        u, v = round(seen[t, 0]), round(seen[t, 1])
+        if not (0 <= u < W and 0 <= v < H):
+            continue
+        patch = depth[t, max(v - r, 0) : v + r + 1, max(u - r, 0) : u + r + 1]
+        good = patch[np.isfinite(patch) & (patch > 0)]
+        if good.size * 2 < patch.size:
+            continue
+        ray = Kinv @ np.array([seen[t, 0], seen[t, 1], 1.0])  # (3,) z = 1
+        p_surface = float(np.median(good)) * ray
+        out[t] = p_surface + surface_offset_m * ray / np.linalg.norm(ray)
+    T = np.asarray(T_base_camera, dtype=float)
+    return out @ T[:3, :3].T + T[:3, 3]  # (F, 3) NaN rows stay NaN
 
 
 def depth_fk_check(

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import median_filter
 from scipy.signal import correlate, correlation_lags
 
 from tasks.validate_timing import CheckResult
@@ -32,6 +33,8 @@ REASON_NO_VARIATION = "no variation"
 REASON_LOW_CORRELATION = "low correlation"
 REASON_AT_LIMIT = "at max_lag_s limit"
 
+#: Width of the force departure's ramp above its threshold, as a share of the threshold.
+CONTACT_RAMP = 0.25
 #: Resampled samples needed for a parabolic peak (3 around it).
 _MIN_SAMPLES = 3
 
@@ -45,7 +48,14 @@ class LagParams:
         max_lag_s: Largest |lag| searched; a peak on this edge is clipped to it.
         min_correlation: Peak correlation below which no lag is reported.
         force_lag_threshold_s: Largest |lag| of force-torque vs the visible contact that passes.
-        camera_lag_threshold_s: Largest |lag| of a camera vs the commanded motion that passes.
+        camera_lag_threshold_s: Largest |lag| of a camera vs the commanded motion that passes (beyond the
+            robot's own response when that is given).
+        contact_half_window_s: Half-width of the window around each finger contact the force is read in.
+        contact_baseline_s: The first part of that window, where the free-space force level and spread are taken.
+        contact_smooth_s: Median filter applied to the force before the departure is measured.
+        contact_envelope_factor: The force has departed from free space once it is this many times
+            farther from the free-space level than free space itself went during the baseline.
+        contact_k_sigma: ... and at least this many robust noise sigmas.
     """
 
     resample_hz: float = 1000.0
@@ -53,6 +63,11 @@ class LagParams:
     min_correlation: float = 0.3
     force_lag_threshold_s: float = 0.03
     camera_lag_threshold_s: float = 0.05
+    contact_half_window_s: float = 0.3
+    contact_baseline_s: float = 0.12
+    contact_smooth_s: float = 0.015
+    contact_envelope_factor: float = 2.0
+    contact_k_sigma: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -201,26 +216,151 @@ def _lag_result(
     return result, _metrics(est)
 
 
-def force_contact_lag_check(
-    ft_ns: np.ndarray, force_norm: np.ndarray, visual_ns: np.ndarray, visual_signal: np.ndarray, params: LagParams
-) -> tuple[CheckResult, dict[str, Any]]:
-    """Check that force-torque and a visual/kinematic contact signal agree in time.
+def finger_contact_times(width_ns: np.ndarray, width: np.ndarray, close_ns: np.ndarray) -> np.ndarray:
+    """When the closing fingers met the object, to a fraction of a sample: the knee of ramp and plateau.
+
+    A parallel gripper closes at constant speed and stops when the pads meet the object, so its
+    width is a straight ramp down and then a plateau. Around each close event (e.g. from
+    ``features.grasp_events_native``) the ramp samples between 20% and 80% of the travel are fitted
+    with a line and the plateau level is the median width after the event; the knee is where the
+    line meets the plateau. Without enough ramp samples the event time itself is kept.
 
     Args:
-        ft_ns: (N,) int64 host-ns times of the force-torque stream.
-        force_norm: (N,) force magnitude.
-        visual_ns: (M,) int64 host-ns times of the contact signal.
-        visual_signal: (M,) visual or kinematic contact signal.
+        width_ns: (N,) int64 host times of the width samples, sorted.
+        width: (N,) finger opening, m.
+        close_ns: (K,) int64 close-event times (threshold crossings near the contact).
+
+    Returns:
+        (K,) int64 contact times in host ns.
+    """
+    width_ns = np.asarray(width_ns, dtype=np.int64)  # (N,)
+    width = np.asarray(width, dtype=np.float64)  # (N,)
+    out = np.asarray(close_ns, dtype=np.int64).copy()  # (K,)
+    for k, t_ev in enumerate(out.tolist()):
+        rel = (width_ns - t_ev).astype(np.float64) / NS_PER_S  # (N,) s after the event
+        before, after = (rel > -0.5) & (rel < 0.0), (rel > 0.03) & (rel < 0.3)
+        if before.sum() < 3 or after.sum() < 3:
+            continue
+        plateau = float(np.median(width[after]))
+        travel = float(width[before].max()) - plateau
+        if travel <= 0:
+            continue
+        ramp = (rel > -0.5) & (rel < 0.02) & (width > plateau + 0.2 * travel) & (width < plateau + 0.8 * travel)
+        if ramp.sum() < 2:
+            continue
+        slope, icpt = np.polyfit(rel[ramp], width[ramp], 1)
+        if slope >= 0:
+            continue
+        knee_s = (plateau - icpt) / slope
+        if abs(knee_s) < 0.1:  # a knee far from the crossing means the fit saw something else
+            out[k] = t_ev + round(knee_s * NS_PER_S)
+    return out
+
+
+def force_departure(
+    ft_ns: np.ndarray, force: np.ndarray, center_ns: int, params: LagParams
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Has the force left its free-space level yet? A latched 0..1 signal on a grid around one contact.
+
+    The force vector (or magnitude) is resampled at ``resample_hz`` over ``center +- contact_half_window_s``
+    and median-filtered over ``contact_smooth_s`` (isolated spikes of a few ms, which real sensors and
+    physics engines both produce, vanish; a step keeps its edge); its free-space level is the median
+    over the first ``contact_baseline_s``, and ``d(t)`` is the distance from that level. Free space
+    itself strays from the level (noise, the transients a new command at the control rate causes):
+    the threshold ``t0`` is ``contact_envelope_factor`` times the largest ``d`` over the baseline (at
+    least ``contact_k_sigma`` robust sigmas). The signal is ``(d - t0) / (CONTACT_RAMP t0)`` clipped to
+    [0, 1] (a narrow ramp, so the step sits at the threshold crossing, sub-sample, whatever the
+    transient's size) and
+    latched by a running maximum, so it is a soft step at the force onset whatever the transient does afterwards (a
+    ringing contact crosses zero; a latched departure does not).
+
+    Args:
+        ft_ns: (N,) int64 host times of the force-torque samples.
+        force: (N, 3) force vectors, or (N,) magnitudes.
+        center_ns: The window's centre (a finger contact), host ns.
+        params: Window, baseline, smoothing and k.
+
+    Returns:
+        ``(grid_ns (M,), signal (M,))``, or None when the force stream does not cover the window.
+    """
+    ft_ns = np.asarray(ft_ns, dtype=np.int64)  # (N,)
+    force = np.asarray(force, dtype=np.float64)
+    force = force[:, None] if force.ndim == 1 else force  # (N, C)
+    keep = np.isfinite(force).all(axis=1)
+    ft_ns, force = ft_ns[keep], force[keep]
+    order = np.argsort(ft_ns, kind="stable")
+    ft_ns, force = ft_ns[order], force[order]
+    half = round(params.contact_half_window_s * NS_PER_S)
+    if ft_ns.size < 3 or ft_ns[0] > center_ns - half or ft_ns[-1] < center_ns + half:
+        return None
+    step_ns = NS_PER_S / params.resample_hz
+    n = int(2 * half // step_ns) + 1
+    grid = center_ns - half + np.round(np.arange(n) * step_ns).astype(np.int64)  # (n,)
+    size = max(1, round(params.contact_smooth_s * params.resample_hz)) | 1  # odd
+    fs = np.stack(
+        [median_filter(resample(ft_ns, force[:, c], grid), size=size, mode="nearest") for c in range(force.shape[1])]
+    )  # (C, n)
+    nb = max(size + 3, round(params.contact_baseline_s * params.resample_hz))
+    level = np.median(fs[:, :nb], axis=1)  # (C,)
+    d = np.linalg.norm(fs - level[:, None], axis=0)  # (n,)
+    envelope = float(d[:nb].max())  # how far free space itself strays (noise, control-rate transients)
+    spread = 1.4826 * float(np.median(np.abs(d[:nb] - np.median(d[:nb]))))
+    floor = max(params.contact_k_sigma * spread, 1e-9 * max(1.0, float(np.abs(level).max())))
+    t0 = max(params.contact_envelope_factor * envelope, floor)
+    dep = np.clip((d - t0) / (CONTACT_RAMP * t0), 0.0, 1.0)  # (n,) 0 up to t0, 1 from (1 + ramp) t0
+    dep[:nb] = 0.0  # the baseline itself defines "not yet"
+    return grid, np.maximum.accumulate(dep)
+
+
+def force_contact_lag_at_contacts(
+    ft_ns: np.ndarray, force: np.ndarray, contact_ns: np.ndarray, params: LagParams
+) -> tuple[CheckResult, dict[str, Any]]:
+    """Force-torque vs the fingers' contact with the object: the lag of the force onset, per contact.
+
+    The visible contact is a step at each finger contact (``finger_contact_times``); the force side
+    is its latched departure from free space (``force_departure``). The two are cross-correlated on
+    a ``resample_hz`` grid (``estimate_lag``, sub-sample by the parabola) within
+    ``max_lag_s`` (at most the window minus its baseline). The value is the median over contacts.
+
+    Args:
+        ft_ns: (N,) int64 host-ns times of the (raw-rate) force-torque stream.
+        force: (N, 3) force vectors (or (N,) magnitudes), zero-compensated.
+        contact_ns: (K,) int64 finger contact times.
         params: Lag settings; ``force_lag_threshold_s`` is the limit.
 
     Returns:
-        The result (value: lag of the force behind the visual signal in s, or None; flagged when
-        ``|value| > force_lag_threshold_s``) and metrics ``lag_s``, ``correlation``, ``reason``.
+        The result (value: median lag of the force behind the contacts in s, None without a
+        measurable contact) and metrics ``lag_s``, ``correlation``, ``reason``, ``contacts`` (one
+        ``{"t_ns", "lag_s", "correlation", "reason"}`` per contact).
     """
-    est = estimate_lag(visual_ns, visual_signal, ft_ns, force_norm, params)
-    summary = "" if est.lag_s is None else _describe("force-torque", "the visible contact", est.lag_s)
-    remedy = "check force_torque.clock_offset_ns in the calibration"
-    return _lag_result(Check.FORCE_CONTACT_LAG, est, params.force_lag_threshold_s, summary, remedy)
+    reach = params.contact_half_window_s - params.contact_baseline_s - 0.01
+    p = LagParams(**{**params.__dict__, "max_lag_s": min(params.max_lag_s, reach)})
+    per: list[dict[str, Any]] = []
+    for t_k in np.asarray(contact_ns, dtype=np.int64).tolist():
+        dep = force_departure(ft_ns, force, t_k, p)
+        if dep is None:
+            per.append({"t_ns": t_k, "lag_s": None, "correlation": 0.0, "reason": REASON_NO_OVERLAP})
+            continue
+        grid, signal = dep
+        est = estimate_lag(grid, (grid >= t_k).astype(np.float64), grid, signal, p)
+        per.append({"t_ns": t_k, **_metrics(est)})
+    lags = [c["lag_s"] for c in per if c["lag_s"] is not None]
+    if not per:
+        est = LagEstimate(None, 0.0, "no finger contact")
+    elif not lags:
+        est = LagEstimate(None, max(c["correlation"] for c in per), per[0]["reason"])
+    else:
+        lag = float(np.median(lags))
+        limit = any(c["reason"] == REASON_AT_LIMIT for c in per)
+        corr = float(np.median([c["correlation"] for c in per if c["lag_s"] is not None]))
+        est = LagEstimate(lag, corr, REASON_AT_LIMIT if limit else REASON_OK)
+    summary = "" if est.lag_s is None else _describe("the force onset", "the finger contact", est.lag_s)
+    if est.lag_s is not None:
+        summary += f" (median of {len(lags)} contact(s))"
+    remedy = "check force_torque.clock_offset_ns in the calibration and the sensor's timestamps"
+    result, metrics = _lag_result(Check.FORCE_CONTACT_LAG, est, params.force_lag_threshold_s, summary, remedy)
+    metrics["contacts"] = per
+    return result, metrics
 
 
 def camera_action_lag_check(
@@ -232,10 +372,14 @@ def camera_action_lag_check(
     *,
     control_hz: float = 10.0,
     camera: str = "camera",
+    robot_lag_s: float | None = None,
 ) -> tuple[CheckResult, dict[str, Any]]:
     """Check that motion seen by a camera follows the commanded motion without a lag.
 
     A camera lagging by whole control steps is a known rig defect, so the lag is also reported in steps.
+    A commanded target always leads the arm's motion by the controller's response (``robot_lag_s``,
+    e.g. the measured joint motion's lag behind the command); when given, the check judges the
+    camera's own delay, ``lag_s - robot_lag_s``, and the lag in steps stays the whole camera-action lag.
 
     Args:
         camera_ns: (N,) int64 host-ns frame times.
@@ -245,23 +389,37 @@ def camera_action_lag_check(
         params: Lag settings; ``camera_lag_threshold_s`` is the limit.
         control_hz: Control rate the whole-step lag is counted in.
         camera: Camera stream name, used in the detail.
+        robot_lag_s: The arm's own lag behind the command, subtracted before judging (None: judge ``lag_s``).
 
     Returns:
-        The result (value: lag of the camera behind the command in s, or None; flagged when
-        ``|value| > camera_lag_threshold_s``) and metrics ``lag_s``, ``correlation``, ``reason``,
-        ``lag_steps`` (``round(lag_s * control_hz)``, None without a lag) and ``control_hz``.
+        The result (value: the camera's delay in s, ``lag_s - robot_lag_s`` (or ``lag_s``), None when
+        not measured; flagged when ``|value| > camera_lag_threshold_s``) and metrics ``lag_s``,
+        ``correlation``, ``reason``, ``lag_steps`` (``round(lag_s * control_hz)``, None without a
+        lag), ``control_hz``, ``robot_lag_s`` and ``camera_delay_s``.
     """
     est = estimate_lag(action_ns, action_motion, camera_ns, camera_motion, params)
     steps = None if est.lag_s is None else round(est.lag_s * control_hz)
+    judged = est
     summary = ""
     if est.lag_s is not None:
         unit = "step" if abs(steps) == 1 else "steps"
         summary = (
             f"{_describe(camera, 'the commanded motion', est.lag_s)} ({steps} control {unit} at {control_hz:g} Hz)"
         )
+        if robot_lag_s is not None:
+            judged = LagEstimate(est.lag_s - robot_lag_s, est.correlation, est.reason)
+            summary += f"; the arm itself follows the command by {robot_lag_s * 1000:.0f} ms, so " + _describe(
+                camera, "the arm", judged.lag_s
+            )
     remedy = f"check cameras.{camera}.clock_offset_ns in the calibration and the camera's frame timestamps"
-    result, metrics = _lag_result(Check.CAMERA_ACTION_LAG, est, params.camera_lag_threshold_s, summary, remedy)
-    metrics.update(lag_steps=steps, control_hz=float(control_hz))
+    result, metrics = _lag_result(Check.CAMERA_ACTION_LAG, judged, params.camera_lag_threshold_s, summary, remedy)
+    metrics.update(
+        lag_s=est.lag_s,
+        lag_steps=steps,
+        control_hz=float(control_hz),
+        robot_lag_s=robot_lag_s,
+        camera_delay_s=judged.lag_s,
+    )
     return result, metrics
 
 
@@ -276,6 +434,8 @@ __all__ = [
     "LagParams",
     "camera_action_lag_check",
     "estimate_lag",
-    "force_contact_lag_check",
+    "finger_contact_times",
+    "force_contact_lag_at_contacts",
+    "force_departure",
     "resample",
 ]

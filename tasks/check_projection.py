@@ -144,6 +144,28 @@ def detect_marker(
     return np.asarray(centroids[best], dtype=np.float64), count  # (2,)
 
 
+def detect_markers(
+    frames: np.ndarray, hsv_low: Sequence[int], hsv_high: Sequence[int], *, min_pixels: int
+) -> np.ndarray:
+    """``detect_marker`` over a stack of frames.
+
+    Args:
+        frames: (T, H, W, 3) uint8 RGB.
+        hsv_low: marker HSV lower bound (OpenCV 8-bit).
+        hsv_high: marker HSV upper bound.
+        min_pixels: blobs smaller than this are noise.
+
+    Returns:
+        (T, 2) float64 centroids, NaN rows where no marker was found.
+    """
+    seen = np.full((frames.shape[0], 2), np.nan)  # (T, 2)
+    for t in range(frames.shape[0]):
+        c, _ = detect_marker(frames[t], hsv_low, hsv_high, min_pixels=min_pixels)
+        if c is not None:
+            seen[t] = c
+    return seen
+
+
 def _pose_hint(camera: str, mount: Mount | str | None) -> str:
     if mount is None:
         return f"check {camera}'s T_base_camera / T_ee_camera in the calibration"
@@ -163,6 +185,7 @@ def ee_projection_check(
     *,
     camera: str,
     mount: Mount | str | None = None,
+    seen: np.ndarray | None = None,
 ) -> CheckOutcome:
     """Compare the projected FK marker with the detected marker in every frame of one camera.
 
@@ -177,6 +200,7 @@ def ee_projection_check(
         params: limits.
         camera: stream name, for the detail.
         mount: the camera's mount, to name the right calibration key (None names both).
+        seen: (T, 2) detections already made (``detect_markers``); None detects here.
 
     Returns:
         ``(CheckResult, metrics)``: value = median error in px (None when too few frames were
@@ -189,11 +213,8 @@ def ee_projection_check(
     uv = project_points(marker_points_in_camera(marker_base, T_base_camera), K, dist)  # (T, 2)
     inside = np.isfinite(uv).all(axis=1)  # (T,)
     inside[inside] = (uv[inside] >= -0.5).all(axis=1) & (uv[inside, 0] < w - 0.5) & (uv[inside, 1] < h - 0.5)
-    seen = np.full((n_frames, 2), np.nan)  # (T, 2) detected centroids
-    for t in range(n_frames):
-        c, _ = detect_marker(frames[t], hsv_low, hsv_high, min_pixels=params.min_marker_pixels)
-        if c is not None:
-            seen[t] = c
+    if seen is None:
+        seen = detect_markers(frames, hsv_low, hsv_high, min_pixels=params.min_marker_pixels)  # (T, 2)
     detected = np.isfinite(seen).all(axis=1)  # (T,)
     usable = inside & detected  # (T,)
     err = np.full(n_frames, np.nan)  # (T,)

@@ -108,6 +108,15 @@ class ConsistencyConfig(_Strict):
     projection_within_tol_frac: float = Field(0.02, gt=0, description="a frame is within tolerance below this share")
     projection_min_visible_frames: int = Field(5, ge=1, description="fewer usable frames: the check does not run")
     marker_min_pixels: int = Field(6, ge=1, description="smallest marker blob that counts as seen")
+    joint_offset_max_explained_frac: float = Field(
+        0.0014, gt=0, description="joint offset: image motion one joint's offset may explain, share of the diagonal"
+    )
+    force_lag_max_s: float = Field(0.03, gt=0, description="force onset vs finger contact: largest |lag|, s")
+    camera_delay_max_s: float = Field(
+        0.1, gt=0, description="camera motion vs the arm's (commanded motion minus the arm's response): |delay|, s"
+    )
+    velocity_max_rel_error: float = Field(0.25, gt=0, description="J(q) qd vs the seen marker motion: median")
+    velocity_min_speed_mps: float = Field(0.05, ge=0, description="slower steps are left out of the velocity check")
     depth_max_error_m: float = Field(0.02, gt=0, description="depth vs FK: median distance allowed, m")
     depth_radius_px: int = Field(2, ge=0, description="pixels around the projection that must mostly have depth")
     depth_min_frames: int = Field(5, ge=1, description="fewer usable depth frames: the check does not run")

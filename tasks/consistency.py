@@ -1,8 +1,16 @@
-"""Cross-modal consistency of one aligned episode: the checks composed over its cameras.
+"""Cross-modal consistency of one aligned episode: the checks composed over its cameras and sensors.
 
 Each camera frame was captured at ``step time - staleness``; the FK gripper marker is placed
 at that instant (joints interpolated from the native stream), so a camera that is simply
-stale is not mistaken for a bad extrinsic. Results are named ``<check>.<camera>``.
+stale is not mistaken for a bad extrinsic. Results are named ``<check>.<camera>`` (or
+``<check>`` for the force-torque check):
+
+- ``ee_projection.<camera>``: FK marker projected vs the marker seen (every calibrated camera);
+- ``joint_offset.<camera>``: the one joint offset that best explains the seen marker (static cameras);
+- ``depth_fk.<depth>``: the depth surface where FK puts the marker;
+- ``joint_ee_velocity.<depth>``: ``J(q) qd`` vs the seen marker's motion, back-projected with depth;
+- ``force_contact_lag``: force onset vs the fingers' contact with the object (raw-rate force);
+- ``camera_action_lag.<camera>``: the camera's motion vs the commanded motion, in s and whole steps.
 """
 
 from __future__ import annotations
@@ -14,22 +22,34 @@ import cv2
 import numpy as np
 
 from tasks.calibration import Calibration, CameraCalib, DepthCalib
-from tasks.check_geometry import GeometryParams, depth_fk_check
+from tasks.check_geometry import GeometryParams, depth_fk_check, joint_ee_velocity_check, marker_track_from_depth
+from tasks.check_joint_offset import JointOffsetParams, joint_offset_check
+from tasks.check_lag import (
+    LagParams,
+    camera_action_lag_check,
+    estimate_lag,
+    finger_contact_times,
+    force_contact_lag_at_contacts,
+)
 from tasks.check_projection import (
     ProjectionParams,
     camera_poses,
-    detect_marker,
+    detect_markers,
     ee_projection_check,
     marker_points_in_camera,
     project_points,
 )
-from tasks.config import ConsistencyConfig
+from tasks.config import ConsistencyConfig, FeaturesConfig
 from tasks.episode import AlignedEpisode
+from tasks.features import grasp_events_native
 from tasks.kinematics import RobotModel
 from tasks.validate_timing import CheckResult
-from tasks.vocab import Check
+from tasks.vocab import NS_PER_S, Check
 
-STAGE_VERSION = 1
+STAGE_VERSION = 2
+
+#: Consecutive distinct frames farther apart than this are not differenced into a velocity.
+MAX_TRACK_GAP_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -41,20 +61,44 @@ class ConsistencyResult:
     previews: dict[str, np.ndarray] = field(default_factory=dict)  # failed check -> (H, W, 3) RGB worst frame
 
 
-def params(cfg: ConsistencyConfig) -> tuple[ProjectionParams, GeometryParams]:
-    """The check functions' parameters from the ``consistency`` config."""
-    return (
-        ProjectionParams(
+@dataclass(frozen=True)
+class ConsistencyParams:
+    """Every check's parameters, and how a grasp is found (the ``features`` settings)."""
+
+    projection: ProjectionParams
+    geometry: GeometryParams
+    lag: LagParams
+    joint_offset: JointOffsetParams
+    grasp: dict[str, float]  # max_width, close_fraction, open_fraction, min_travel_m
+
+
+def params(cfg: ConsistencyConfig, features: FeaturesConfig, max_gripper_width: float) -> ConsistencyParams:
+    """The check functions' parameters from the ``consistency`` and ``features`` config."""
+    return ConsistencyParams(
+        projection=ProjectionParams(
             max_median_error_frac=cfg.projection_max_median_frac,
             within_tol_frac=cfg.projection_within_tol_frac,
             min_visible_frames=cfg.projection_min_visible_frames,
             min_marker_pixels=cfg.marker_min_pixels,
         ),
-        GeometryParams(
+        geometry=GeometryParams(
+            max_velocity_rel_error=cfg.velocity_max_rel_error,
+            min_speed_mps=cfg.velocity_min_speed_mps,
             max_depth_error_m=cfg.depth_max_error_m,
             depth_radius_px=cfg.depth_radius_px,
             min_depth_frames=cfg.depth_min_frames,
         ),
+        lag=LagParams(
+            force_lag_threshold_s=cfg.force_lag_max_s,
+            camera_lag_threshold_s=cfg.camera_delay_max_s,
+        ),
+        joint_offset=JointOffsetParams(max_explained_frac=cfg.joint_offset_max_explained_frac),
+        grasp={
+            "max_width": float(max_gripper_width),
+            "close_fraction": features.grasp_close_fraction,
+            "open_fraction": features.grasp_open_fraction,
+            "min_travel_m": features.grasp_min_travel_m,
+        },
     )
 
 
@@ -89,50 +133,161 @@ def _marker(robot: RobotModel, q: np.ndarray, center: np.ndarray) -> tuple[np.nd
     return T_base_ee, T_base_ee[:, :3, :3] @ center + T_base_ee[:, :3, 3]  # (F, 4, 4), (F, 3)
 
 
+def distinct_frames(aligned: AlignedEpisode, name: str) -> np.ndarray:
+    """Steps holding each camera frame once (the first step that chose it), for motion and tracks."""
+    s = aligned.observations[name]
+    steps = np.flatnonzero(s.valid)  # (V,)
+    _, first = np.unique(s.source_index[steps], return_index=True)
+    return steps[np.sort(first)]  # (F,)
+
+
+def joint_velocities_at(aligned: AlignedEpisode, t_ns: np.ndarray) -> np.ndarray:
+    """Joint velocities at arbitrary host times: the recorded stream, else differentiated positions."""
+    nat = aligned.native.get("joint_velocities")
+    if nat is None:
+        pos = aligned.native["joint_positions"]
+        rel = (pos.timestamps_ns - pos.timestamps_ns[0]).astype(np.float64) / NS_PER_S  # (N,)
+        nat_data, nat_ns = np.gradient(pos.data, rel, axis=0), pos.timestamps_ns
+    else:
+        nat_data, nat_ns = nat.data, nat.timestamps_ns
+    rel = (nat_ns - nat_ns[0]).astype(np.float64)  # (N,)
+    x = (np.asarray(t_ns) - nat_ns[0]).astype(np.float64)  # (F,)
+    return np.stack([np.interp(x, rel, nat_data[:, j]) for j in range(nat_data.shape[1])], axis=1)  # (F, n)
+
+
+def ee_speed(robot: RobotModel, q: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """Speed of the ee frame origin along a joint trajectory, by central differences of FK, m/s (F,)."""
+    p = robot.frame_poses(q)[:, :3, 3]  # (F, 3)
+    t = (np.asarray(t_ns) - t_ns[0]).astype(np.float64) / NS_PER_S  # (F,)
+    return np.linalg.norm(np.gradient(p, t, axis=0), axis=1) if len(t) > 1 else np.zeros(len(t))
+
+
+def image_motion(frames: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean absolute grey-level change between consecutive frames, at the midpoint of their times.
+
+    Args:
+        frames: (F, H, W, 3) uint8 RGB, in time order.
+        t_ns: (F,) int64 capture times.
+
+    Returns:
+        ``(mid_ns (F-1,), motion (F-1,))`` in grey levels per frame pair.
+    """
+    grey = frames.astype(np.float32).mean(axis=3)  # (F, H, W)
+    motion = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2))  # (F-1,)
+    mid = t_ns[:-1] + (t_ns[1:] - t_ns[:-1]) // 2  # (F-1,)
+    return mid, motion.astype(np.float64)
+
+
+def _force_lag(aligned: AlignedEpisode, p: ConsistencyParams) -> tuple[CheckResult, dict[str, Any]] | None:
+    ft, width = aligned.native.get("force_torque"), aligned.native.get("gripper_width")
+    if ft is None or width is None:
+        return None
+    w = width.data[:, 0]
+    grasps = grasp_events_native(width.timestamps_ns, w, aligned.timestamps_ns, **p.grasp)
+    contacts = finger_contact_times(width.timestamps_ns, w, grasps.close_ns)  # (K,)
+    return force_contact_lag_at_contacts(ft.timestamps_ns, ft.data[:, :3], contacts, p.lag)
+
+
+def _robot_lag_s(aligned: AlignedEpisode, robot: RobotModel, lag: LagParams) -> tuple[float | None, Any]:
+    """How far the measured arm motion follows the commanded one (the controller's response)."""
+    cmd = aligned.actions.get("joint_positions_cmd")
+    if cmd is None:
+        return None, None
+    steps = np.flatnonzero(cmd.valid)  # (T',)
+    _, first = np.unique(cmd.source_index[steps], return_index=True)
+    steps = steps[np.sort(first)]  # each command once
+    cmd_ns = aligned.timestamps_ns[steps] - cmd.staleness_ns[steps]  # when each command was sent
+    cmd_speed = ee_speed(robot, cmd.data[steps], cmd_ns)  # (T',)
+    nat = aligned.native["joint_positions"]
+    meas = ee_speed(robot, nat.data, nat.timestamps_ns)  # (N,)
+    est = estimate_lag(cmd_ns, cmd_speed, nat.timestamps_ns, meas, lag)
+    return est.lag_s, (cmd_ns, cmd_speed)
+
+
 def consistency_checks(
     aligned: AlignedEpisode,
     robot: RobotModel,
     calib: Calibration,
-    *,
-    projection: ProjectionParams,
-    geometry: GeometryParams,
+    p: ConsistencyParams,
 ) -> ConsistencyResult:
-    """Run the marker-projection and depth-vs-FK checks on every calibrated camera the episode has."""
+    """Run every consistency check the episode's streams and calibration allow."""
     checks: dict[str, CheckResult] = {}
     metrics: dict[str, Any] = {}
     previews: dict[str, np.ndarray] = {}
+
+    force = _force_lag(aligned, p)
+    if force is not None:
+        checks[Check.FORCE_CONTACT_LAG.value], metrics[Check.FORCE_CONTACT_LAG.value] = force
+
+    robot_lag, command = _robot_lag_s(aligned, robot, p.lag)
+    if command is not None:
+        for name in calib.cameras:
+            if name not in aligned.observations or aligned.observations[name].data.ndim != 4:
+                continue
+            steps = distinct_frames(aligned, name)
+            if steps.size < 3:
+                continue
+            t_ns, _ = frame_times_ns(aligned, name)
+            mid, motion = image_motion(aligned.observations[name].data[steps], t_ns[steps])
+            key = f"{Check.CAMERA_ACTION_LAG.value}.{name}"
+            checks[key], metrics[key] = camera_action_lag_check(
+                mid, motion, *command, p.lag, control_hz=aligned.control_hz, camera=name, robot_lag_s=robot_lag
+            )
+
     marker = calib.gripper_marker
     if marker is None or marker.type != "color":
-        return ConsistencyResult(checks, {"skipped": "no color gripper_marker in the calibration"})
+        metrics["skipped"] = "no color gripper_marker in the calibration: marker checks not run"
+        return ConsistencyResult(checks, metrics, previews)
     center = np.asarray(marker.center_in_ee_frame, dtype=np.float64)
     radius = float((getattr(marker, "shape", None) or {}).get("sphere_radius_m", 0.0))
+    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # static camera -> steps, seen, times
+    views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera -> frames, projected, seen
     for name, cam in calib.cameras.items():
         if not isinstance(cam, CameraCalib) or name not in aligned.observations:
             continue
         t_ns, valid = frame_times_ns(aligned, name)
-        T_base_ee, marker_base = _marker(robot, joints_at(aligned, t_ns[valid]), center)
+        frames = aligned.observations[name].data[valid]  # (F, H, W, 3)
+        q = joints_at(aligned, t_ns[valid])  # (F, n)
+        T_base_ee, marker_base = _marker(robot, q, center)
         fixed = cam.T_base_camera if cam.mount.value == "static" else cam.T_ee_camera
         T_base_cam = camera_poses(cam.mount, T_base_ee, np.asarray(fixed, dtype=np.float64))  # (F, 4, 4)
+        seen = detect_markers(frames, marker.hsv_low, marker.hsv_high, min_pixels=p.projection.min_marker_pixels)
         result, m = ee_projection_check(
-            aligned.observations[name].data[valid],
+            frames,
             marker_base,
             T_base_cam,
             np.asarray(cam.K),
             np.asarray(cam.dist),
             marker.hsv_low,
             marker.hsv_high,
-            projection,
+            p.projection,
             camera=name,
             mount=cam.mount,
+            seen=seen,
         )
         key = f"{Check.EE_PROJECTION.value}.{name}"
         checks[key], metrics[key] = result, m
-        if not result.passed and m.get("worst_frame") is not None:
-            w = int(m["worst_frame"])
-            frame = aligned.observations[name].data[valid][w]
-            uv = project_points(marker_points_in_camera(marker_base[w : w + 1], T_base_cam[w]), cam.K, cam.dist)[0]
-            seen, _ = detect_marker(frame, marker.hsv_low, marker.hsv_high, min_pixels=projection.min_marker_pixels)
-            previews[key] = draw_preview(frame, uv, seen)
+        uv_all = project_points(marker_points_in_camera(marker_base, T_base_cam), cam.K, cam.dist)  # (F, 2)
+        views[name] = (frames, uv_all, seen)
+        if cam.mount.value != "static":
+            continue
+        steps = np.flatnonzero(valid)  # (F,) steps of the rows above
+        once = np.isin(steps, distinct_frames(aligned, name))  # (F,) each frame once
+        seen_by[name] = (steps[once], seen[once], t_ns[steps[once]])
+        key = f"{Check.JOINT_OFFSET.value}.{name}"
+        checks[key], metrics[key] = joint_offset_check(
+            seen[once],
+            q[once],
+            joint_velocities_at(aligned, t_ns[steps[once]]),
+            robot,
+            center,
+            np.asarray(cam.T_base_camera, dtype=np.float64),
+            np.asarray(cam.K),
+            np.asarray(cam.dist),
+            frames.shape[1:3],
+            p.joint_offset,
+            camera=name,
+        )
     for name, dcal in calib.cameras.items():
         if not isinstance(dcal, DepthCalib) or name not in aligned.observations:
             continue
@@ -141,14 +296,73 @@ def consistency_checks(
             continue
         t_ns, valid = frame_times_ns(aligned, name)
         _, marker_base = _marker(robot, joints_at(aligned, t_ns[valid]), center)
-        result, m = depth_fk_check(
-            aligned.observations[name].data[valid],
-            np.asarray(cam.K),
-            np.asarray(cam.T_base_camera, dtype=np.float64),
-            marker_base,
-            geometry,
-            surface_offset_m=radius,
-        )
-        checks[f"{Check.DEPTH_FK.value}.{name}"] = result
-        metrics[f"{Check.DEPTH_FK.value}.{name}"] = m
+        K, T_cam = np.asarray(cam.K), np.asarray(cam.T_base_camera, dtype=np.float64)
+        depth = aligned.observations[name].data
+        result, m = depth_fk_check(depth[valid], K, T_cam, marker_base, p.geometry, surface_offset_m=radius)
+        checks[f"{Check.DEPTH_FK.value}.{name}"], metrics[f"{Check.DEPTH_FK.value}.{name}"] = result, m
+        if dcal.aligned_to in seen_by:
+            source = f"{dcal.aligned_to} marker back-projected with {name}"
+            result, m = _velocity_check(
+                aligned, robot, seen_by[dcal.aligned_to], depth, K, T_cam, center, radius, p, source
+            )
+            key = f"{Check.JOINT_EE_VELOCITY.value}.{name}"
+            checks[key], metrics[key] = result, m
+    for key, result in checks.items():  # every failed check gets its camera's worst frame, FK marker drawn
+        if result.passed:
+            continue
+        camera = _preview_camera(key, calib, views)
+        if camera is not None:
+            previews[key] = worst_frame_preview(*views[camera])
     return ConsistencyResult(checks, metrics, previews)
+
+
+def _preview_camera(key: str, calib: Calibration, views: dict[str, Any]) -> str | None:
+    """The colour camera a failed check is best shown on: its own, a depth camera's colour one, else any."""
+    suffix = key.split(".", 1)[1] if "." in key else None
+    if suffix in views:
+        return suffix
+    cam = calib.cameras.get(suffix) if suffix else None
+    if isinstance(cam, DepthCalib) and cam.aligned_to in views:
+        return cam.aligned_to
+    ranked = sorted(views, key=lambda n: calib.cameras[n].mount.value != "static")  # static cameras first
+    return ranked[0] if ranked else None
+
+
+def worst_frame_preview(frames: np.ndarray, uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """The frame where the projected FK marker and the seen one are farthest apart, both drawn on it.
+
+    Args:
+        frames: (F, H, W, 3) uint8 RGB.
+        uv: (F, 2) projected FK marker, NaN where not projectable.
+        seen: (F, 2) detected marker, NaN where not seen.
+    """
+    err = np.linalg.norm(uv - seen, axis=1)  # (F,) NaN where either is missing
+    if np.isfinite(err).any():
+        w = int(np.nanargmax(err))
+    else:
+        w = frames.shape[0] // 2
+    detected = seen[w] if np.isfinite(seen[w]).all() else None
+    return draw_preview(frames[w], uv[w], detected)
+
+
+def _velocity_check(
+    aligned: AlignedEpisode,
+    robot: RobotModel,
+    frames: tuple[np.ndarray, np.ndarray, np.ndarray],
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_cam: np.ndarray,
+    center: np.ndarray,
+    radius: float,
+    p: ConsistencyParams,
+    source: str,
+) -> tuple[CheckResult, dict[str, Any]]:
+    """``J(q) qd`` at the marker vs the seen marker's motion between consecutive frames (depth back-projected)."""
+    steps, seen, t_ns = frames  # (F,), (F, 2), (F,) distinct frames of the colour camera
+    track = marker_track_from_depth(seen, depth[steps], K, T_cam, p.geometry, surface_offset_m=radius)  # (F, 3)
+    dt = np.diff(t_ns).astype(np.float64) / NS_PER_S  # (F-1,)
+    v_obs = np.diff(track, axis=0) / np.where(dt > 0, dt, np.nan)[:, None]  # (F-1, 3) NaN where a side is missing
+    v_obs[dt > MAX_TRACK_GAP_S] = np.nan
+    mid = t_ns[:-1] + (t_ns[1:] - t_ns[:-1]) // 2  # (F-1,)
+    q, qd = joints_at(aligned, mid), joint_velocities_at(aligned, mid)  # (F-1, n) each
+    return joint_ee_velocity_check(robot, q, qd, v_obs, p.geometry, point_in_ee=center, source=source)

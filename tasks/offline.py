@@ -11,13 +11,17 @@ from datetime import datetime
 from pathlib import Path
 
 from tasks import align as align_mod
+from tasks import consistency as consistency_mod
 from tasks.calibration import Calibration, index_calibrations, resolve_urdf
-from tasks.config import PipelineConfig
+from tasks.config import PipelineConfig, load_yaml
 from tasks.episode import AlignedEpisode, RawEpisode
 from tasks.kinematics import RobotModel, load_robot
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT
 from tasks.raw_format import read_raw_episode
+from tasks.validate import validate
+from tasks.validate_timing import CheckResult
+from tasks.vocab import Check
 
 
 @dataclass(frozen=True)
@@ -52,3 +56,28 @@ def prepare(path: Path, calib_root: Path, cfg: PipelineConfig | None = None) -> 
     aligned = align_with(raw, c, cfg)
     robot = load_robot(resolve_urdf(calib_root, CONF_ROOT, c.robot.urdf), c.robot.ee_frame)
     return Prepared(raw=raw, calib=c, aligned=aligned, robot=robot)
+
+
+def check_consistency(p: Prepared, cfg: PipelineConfig | None = None) -> consistency_mod.ConsistencyResult:
+    """The consistency stage's checks on a prepared episode, with the robot's gripper width from conf."""
+    cfg = cfg or PipelineConfig()
+    robot_yaml = CONF_ROOT / cfg.robots_dir / str(p.raw.metadata["robot"]) / "robot.yaml"
+    max_width = float(load_yaml(robot_yaml).get("gripper", {}).get("max_width", 0.08))
+    params = consistency_mod.params(cfg.consistency, cfg.features, max_width)
+    return consistency_mod.consistency_checks(p.aligned, p.robot, p.calib, params)
+
+
+def soft_fault_checks(path: Path, calib_root: Path, cfg: PipelineConfig | None = None) -> dict[str, CheckResult]:
+    """Every check a soft fault should trip: the consistency checks and validation's causality."""
+    cfg = cfg or PipelineConfig()
+    p = prepare(path, calib_root, cfg)
+    checks = dict(check_consistency(p, cfg).checks)
+    val = validate(
+        p.raw,
+        load_modality_spec(CONF_ROOT / cfg.modalities),
+        cfg.validation,
+        p.calib.clock_offsets(),
+        ft_range=p.calib.force_torque.range if p.calib.force_torque else None,
+    )
+    checks[Check.CAUSALITY.value] = val.get(Check.CAUSALITY)
+    return checks

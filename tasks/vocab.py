@@ -94,6 +94,21 @@ class Check(str, Enum):
     JOINT_EE_VELOCITY = "joint_ee_velocity"
     DEPTH_FK = "depth_fk"
     CAMERA_ACTION_LAG = "camera_action_lag"
+    JOINT_OFFSET = "joint_offset"
+
+
+#: The cross-modal consistency checks (they flag for review, never reject).
+CONSISTENCY_CHECKS = frozenset(
+    c.value
+    for c in (
+        Check.EE_PROJECTION,
+        Check.JOINT_OFFSET,
+        Check.DEPTH_FK,
+        Check.FORCE_CONTACT_LAG,
+        Check.JOINT_EE_VELOCITY,
+        Check.CAMERA_ACTION_LAG,
+    )
+)
 
 
 class Stage(str, Enum):

@@ -9,6 +9,7 @@ from tasks.check_geometry import (
     depth_fk_check,
     ee_velocity_from_joints,
     joint_ee_velocity_check,
+    marker_track_from_depth,
 )
 from tasks.kinematics import load_robot
 from tasks.paths import CONF_ROOT
@@ -84,17 +85,37 @@ def test_exact_velocity_passes(robot):
     json.dumps(m), json.dumps(res.to_json())
 
 
-def test_scaled_velocity_flagged_with_one_third(robot):
+def test_scaled_velocity_flagged_by_its_gain(robot):
     q, qd = _trajectory()
     v = ee_velocity_from_joints(robot, q, qd)[:, :3]
     res, m = joint_ee_velocity_check(robot, q, qd, 1.5 * v, P)
-    # |v - 1.5 v| / |1.5 v| = 1/3 at every step
+    # the observed motion is 1.5 x J qd: gain 1.5, |gain - 1| = 0.5; per step |v - 1.5 v| / |1.5 v| = 1/3
     assert not res.passed
-    assert res.value == pytest.approx(1 / 3, abs=1e-12) and m["p90"] == pytest.approx(1 / 3, abs=1e-12)
+    assert res.value == pytest.approx(0.5, abs=1e-12) and m["gain"] == pytest.approx(1.5, abs=1e-12)
+    assert m["cosine"] == pytest.approx(1.0, abs=1e-12)
+    assert m["median_step_rel_error"] == pytest.approx(1 / 3, abs=1e-12)
+    assert m["p90_step_rel_error"] == pytest.approx(1 / 3, abs=1e-12)
     assert "encoder" in res.detail and "URDF" in res.detail
 
 
-def test_joint2_encoder_offset_gives_expected_error(robot):
+def test_degrees_per_second_units_bug_is_flagged(robot):
+    q, qd = _trajectory()
+    v = ee_velocity_from_joints(robot, q, qd)[:, :3]
+    res, m = joint_ee_velocity_check(robot, q, np.degrees(qd), v, P)  # velocities logged in deg/s
+    assert not res.passed and m["gain"] == pytest.approx(np.pi / 180.0, rel=1e-9)
+
+
+def test_zero_mean_noise_averages_out_of_the_gain(robot):
+    q, qd = _trajectory()
+    v = ee_velocity_from_joints(robot, q, qd)[:, :3]
+    noise = np.random.default_rng(3).normal(0.0, 0.05, v.shape)  # 5 cm/s per axis
+    res, m = joint_ee_velocity_check(robot, q, qd, v + noise, P)
+    expected_gain = 1.0 + float(np.sum(v * noise) / np.sum(v * v))  # the least-squares gain, by hand
+    assert res.passed and m["gain"] == pytest.approx(expected_gain, abs=1e-12)
+    assert res.value == pytest.approx(abs(expected_gain - 1.0), abs=1e-12)
+
+
+def test_joint2_encoder_offset_gives_expected_gain(robot):
     q, qd = _trajectory()
     q_true = q.copy()
     q_true[:, 1] += 0.05  # encoder reads 0.05 rad low on joint 2
@@ -103,36 +124,49 @@ def test_joint2_encoder_offset_gives_expected_error(robot):
         2 * eps
     )
     v_model = ee_velocity_from_joints(robot, q, qd)[:, :3]
-    speed = np.linalg.norm(v_obs, axis=1)
-    keep = speed >= P.min_speed_mps
-    expected = np.median(np.linalg.norm(v_model - v_obs, axis=1)[keep] / speed[keep])
-    assert 0.02 < expected < 0.25  # a 0.05 rad offset is a few percent of the velocity
+    keep = np.linalg.norm(v_model, axis=1) >= P.min_speed_mps
+    gain = np.sum(v_model[keep] * v_obs[keep]) / np.sum(v_model[keep] ** 2)
+    expected = abs(gain - 1.0)
+    assert expected < 0.25  # a 0.05 rad offset barely changes the speed: the joint_offset check's job
     res, _ = joint_ee_velocity_check(robot, q, qd, v_obs, P)
-    assert res.passed and res.value == pytest.approx(expected, abs=1e-6)
-    tight, _ = joint_ee_velocity_check(robot, q, qd, v_obs, GeometryParams(max_velocity_rel_error=0.01))
-    assert not tight.passed and tight.value == pytest.approx(expected, abs=1e-6)
+    assert res.passed and res.value == pytest.approx(expected, abs=1e-9)
+    tight, _ = joint_ee_velocity_check(robot, q, qd, v_obs, GeometryParams(max_velocity_rel_error=expected / 2))
+    assert not tight.passed and tight.value == pytest.approx(expected, abs=1e-9)
 
 
 def test_slow_steps_are_excluded(robot):
     q, qd = _trajectory()
+    qd[::3] *= 1e-3  # every third step nearly still
     v = ee_velocity_from_joints(robot, q, qd)[:, :3]
     v_obs = v.copy()
-    slow = np.arange(0, 40, 3)
-    v_obs[slow] = [0.01, 0.0, 0.0]  # garbage at slow steps: would be a huge relative error
+    slow = np.linalg.norm(v, axis=1) < P.min_speed_mps
+    assert slow.sum() >= 10
+    v_obs[slow] = [0.3, 0.0, 0.0]  # garbage at slow steps: would wreck the gain
     v_obs[5] = np.nan
     res, m = joint_ee_velocity_check(robot, q, qd, v_obs, P)
-    fast = (np.linalg.norm(v, axis=1) >= P.min_speed_mps) & ~np.isin(np.arange(40), np.r_[slow, 5])
     assert res.passed and res.value < 1e-12
-    assert m["steps_used"] == int(fast.sum()) and m["steps_total"] == 40
+    assert m["steps_used"] == int((~slow & (np.arange(40) != 5)).sum()) and m["steps_total"] == 40
+
+
+def test_marker_point_velocity_adds_the_rotation(robot):
+    q, qd = _trajectory()
+    twist = ee_velocity_from_joints(robot, q, qd)
+    c = np.array([0.0, 0.0, 0.05])
+    R = robot.frame_poses(q)[:, :3, :3]
+    v_point = twist[:, :3] + np.cross(twist[:, 3:], R @ c)
+    res, _ = joint_ee_velocity_check(robot, q, qd, v_point, P, point_in_ee=c)
+    assert res.passed and res.value < 1e-12
+    off, _ = joint_ee_velocity_check(robot, q, qd, v_point, P)  # compared at the ee origin instead
+    assert off.value > 1e-6
 
 
 def test_too_few_moving_steps_not_run(robot):
     q, qd = _trajectory(8)
+    qd[4:] = 0.0  # four moving steps left
     v = ee_velocity_from_joints(robot, q, qd)[:, :3]
-    v[4:] = 0.0  # four moving steps left
     res, m = joint_ee_velocity_check(robot, q, qd, 3.0 * v, P)
     assert res.passed and res.value is None and "not run" in res.detail
-    assert m["steps_used"] == 4 and m["median"] is None
+    assert m["steps_used"] == 4 and m["gain"] is None
     json.dumps(res.to_json())
 
 
@@ -240,3 +274,22 @@ def test_one_pixel_misalignment_still_passes():
 def test_bad_shapes_raise():
     with pytest.raises(ValueError):
         depth_fk_check(_plane(3), K, T_BASE_CAM, np.zeros((4, 3)), P)
+
+
+# ---------------------------------------------------------------- marker track from depth
+
+
+def test_marker_track_back_projects_pixel_and_depth():
+    # a sphere of radius 2 cm centred at a known base point: the camera sees its near surface
+    u, v, z_surface = 20.3, 40.7, 1.1  # the marker's pixel, and the depth (z) of its near surface point
+    ray = _ray(u, v)
+    c_cam = z_surface * ray + 0.02 * ray / np.linalg.norm(ray)  # the centre is 2 cm behind it along the ray
+    c_base = T_BASE_CAM[:3, :3] @ c_cam + T_BASE_CAM[:3, 3]
+    depth = np.full((2, H, W), z_surface, dtype=np.float32)
+    depth[1] = 0.0  # the second frame sees a hole
+    seen = np.array([[u, v], [u, v]])
+    track = marker_track_from_depth(seen, depth, K, T_BASE_CAM, P, surface_offset_m=0.02)
+    np.testing.assert_allclose(track[0], c_base, atol=1e-5)  # float32 depth
+    assert np.isnan(track[1]).all()
+    gone = marker_track_from_depth(np.full((1, 2), np.nan), depth[:1], K, T_BASE_CAM, P)
+    assert np.isnan(gone).all()

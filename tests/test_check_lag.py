@@ -17,7 +17,9 @@ from tasks.check_lag import (
     LagParams,
     camera_action_lag_check,
     estimate_lag,
-    force_contact_lag_check,
+    finger_contact_times,
+    force_contact_lag_at_contacts,
+    force_departure,
     resample,
 )
 from tasks.vocab import Check, Severity
@@ -177,46 +179,119 @@ def test_disjoint_streams_have_no_overlap():
 # --- the checks ---------------------------------------------------------------------------------
 
 
-def force_case(lag: float):
-    """Visual contact signal and the force norm lagging it by ``lag`` (args of the force check)."""
-    vis_ns, vis, ft_ns, force = delayed_pair(lag, a_hz=30.0, b_hz=1000.0)
-    return ft_ns, np.abs(force), vis_ns, np.abs(vis)
+CONTACT_S = 4.2371  # true finger contact, s after T0 (not on any sample)
 
 
-def test_force_lag_of_62_ms_is_flagged():
-    result, metrics = force_contact_lag_check(*force_case(0.062), P)
+def gripper_width(contact_s: float = CONTACT_S, obj_w: float = 0.046, speed: float = 0.1):
+    """100 Hz width: open, a constant-speed ramp down, a plateau at the object from ``contact_s``."""
+    ts = stamps(100.0, 8.0, start_s=0.0023)
+    t = secs(ts)
+    w = np.clip(obj_w + speed * (contact_s - t), obj_w, 0.08)  # (N,)
+    return ts, w
+
+
+def contact_force(lag_s: float, seed: int = 0, spikes: bool = True):
+    """1 kHz force vectors: free-space noise (+ a 20 Hz train of control-rate jolts), a ringing grasp at
+    ``CONTACT_S + lag_s``, and the object's weight from 0.3 s later."""
+    rng = np.random.default_rng(seed)
+    ts = stamps(1000.0, 8.0, start_s=0.0007)
+    t = secs(ts)
+    f = rng.normal(0.0, 0.07, (t.size, 3))  # (N, 3)
+    f[:, 2] += 0.4  # an uncompensated offset: the level is measured, not assumed to be 0
+    if spikes:
+        jolt = np.zeros(t.size)
+        for tj in np.arange(0.05, 8.0, 0.05):
+            dt = t - tj
+            jolt += 6.0 * np.exp(-np.clip(dt, 0.0, None) / 0.003) * (dt >= 0)
+        f[:, 1] += jolt
+    dt = np.clip(t - (CONTACT_S + lag_s), 0.0, None)
+    on = t >= CONTACT_S + lag_s
+    f[:, 1] += on * 2.5 * np.exp(-dt / 0.04) * np.sin(2 * np.pi * 18.0 * dt)
+    f[:, 2] += (t >= CONTACT_S + lag_s + 0.3) * 3.0
+    return ts, f
+
+
+def test_finger_contact_is_the_knee_of_ramp_and_plateau():
+    ts, w = gripper_width()
+    crossing = ts[np.argmax(w <= 0.0465)]  # a threshold crossing just before the contact
+    (knee,) = finger_contact_times(ts, w, np.array([crossing]))
+    assert knee == pytest.approx(T0 + round(CONTACT_S * 1e9), abs=1000)  # within 1 us
+
+
+def test_finger_contact_without_a_ramp_keeps_the_event_time():
+    ts = stamps(100.0, 2.0)
+    w = np.full(ts.size, 0.03)  # already closed: no ramp to fit
+    np.testing.assert_array_equal(finger_contact_times(ts, w, ts[[50]]), ts[[50]])
+
+
+def test_force_departure_is_a_latched_step_at_the_onset():
+    ts, f = contact_force(0.0)
+    grid, dep = force_departure(ts, f, T0 + round(CONTACT_S * 1e9), P)
+    rel = (grid - T0) / 1e9 - CONTACT_S
+    assert dep[rel < -0.002].max() == 0.0  # free space, jolts included, never departs
+    assert dep[rel > 0.008].min() > 0.3  # departed within 8 ms of the onset
+    assert dep[rel > 0.02].min() == dep.max() > 0.5  # and latched through the ring's zero crossings
+    assert np.all(np.diff(dep) >= 0)
+    # without the jolts free space strays less, so the same ring departs fully
+    _, quiet = force_departure(*contact_force(0.0, spikes=False), T0 + round(CONTACT_S * 1e9), P)
+    assert quiet[rel < -0.002].max() == 0.0 and quiet[rel > 0.01].min() == 1.0
+
+
+def test_force_departure_needs_the_window_covered():
+    ts, f = contact_force(0.0)
+    assert force_departure(ts, f, ts[100], P) is None
+
+
+@pytest.mark.parametrize("spikes", [False, True])
+@pytest.mark.parametrize("lag", [0.0, 0.012, 0.060, -0.045])
+def test_force_lag_at_contacts_recovers_the_delay(lag, spikes):
+    ts_w, w = gripper_width()
+    contacts = finger_contact_times(ts_w, w, ts_w[[np.argmax(w <= 0.0465)]])
+    ts, f = contact_force(lag, spikes=spikes)
+    result, metrics = force_contact_lag_at_contacts(ts, f, contacts, P)
     assert result.name == Check.FORCE_CONTACT_LAG and result.severity == Severity.FLAG
-    assert not result.passed
-    assert result.value == pytest.approx(0.062, abs=1e-3)
-    assert result.threshold == 0.03
-    assert result.detail == (
-        "force-torque lags the visible contact by 62 ms: check force_torque.clock_offset_ns in the calibration"
-    )
-    assert metrics["lag_s"] == result.value and metrics["reason"] == REASON_OK and metrics["correlation"] > 0.9
-    assert result.reason().startswith("force_contact_lag: value 0.06")
+    # the onset is where the ring first clears free space's own excursions: within ~1 ms of the true
+    # contact, within ~6 ms when 6 N control-rate jolts (2.4x the ring) set that threshold high
+    assert result.value == pytest.approx(lag, abs=7e-3 if spikes else 1.5e-3)
+    assert result.passed is (abs(lag) <= 0.03) and result.threshold == 0.03
+    assert metrics["reason"] == REASON_OK and metrics["correlation"] > 0.9
+    assert len(metrics["contacts"]) == 1 and metrics["contacts"][0]["t_ns"] == int(contacts[0])
     json.dumps({**result.to_json(), **metrics})
 
 
-def test_force_leading_is_flagged_on_absolute_value():
-    result, _ = force_contact_lag_check(*force_case(-0.062), P)
-    assert not result.passed and result.value == pytest.approx(-0.062, abs=1e-3)
-    assert result.detail.startswith("force-torque leads the visible contact by 62 ms: ")
-    assert "|value| > threshold 0.03" in result.reason()
+def test_force_lag_detail_names_the_direction_and_the_fix():
+    ts_w, w = gripper_width()
+    contacts = finger_contact_times(ts_w, w, ts_w[[np.argmax(w <= 0.0465)]])
+    late, _ = force_contact_lag_at_contacts(*contact_force(0.060, spikes=False), contacts, P)
+    assert late.detail.startswith("the force onset lags the finger contact by 61 ms (median of 1 contact(s)): ")
+    assert "force_torque.clock_offset_ns" in late.detail and "|value| > threshold 0.03" in late.reason()
+    early, _ = force_contact_lag_at_contacts(*contact_force(-0.045, spikes=False), contacts, P)
+    assert early.detail.startswith("the force onset leads the finger contact by 44 ms")
 
 
-def test_force_lag_of_10_ms_passes():
-    result, metrics = force_contact_lag_check(*force_case(0.010), P)
-    assert result.passed and result.value == pytest.approx(0.010, abs=1e-3)
-    assert result.detail.startswith("force-torque lags the visible contact by 10 ms, within 30 ms")
-    assert metrics["reason"] == REASON_OK
+def test_force_lag_median_over_two_contacts():
+    ts_w, w = gripper_width()
+    c = finger_contact_times(ts_w, w, ts_w[[np.argmax(w <= 0.0465)]])[0]
+    ts, f = contact_force(0.060, spikes=False)
+    ts2, f2 = contact_force(0.060, seed=1, spikes=False)
+    shift = 2_000_000_000  # a second grasp 2 s later: same shape
+    later = np.searchsorted(ts, c + shift - 500_000_000)
+    f[later:] = f2[: ts.size - later] + 0.0
+    _, metrics = force_contact_lag_at_contacts(ts, f, np.array([c, c + shift]), P)
+    assert [m["t_ns"] for m in metrics["contacts"]] == [int(c), int(c + shift)]
 
 
-def test_force_lag_not_measured_passes_with_the_reason():
-    ft_ns, force, vis_ns, _ = force_case(0.0)
-    result, metrics = force_contact_lag_check(ft_ns, force, vis_ns, np.zeros(vis_ns.size), P)
-    assert result.passed and result.value is None
-    assert result.detail.startswith(f"lag not measured: {REASON_NO_VARIATION}")
-    assert metrics == {"lag_s": None, "correlation": 0.0, "reason": REASON_NO_VARIATION}
+def test_no_finger_contact_is_not_measured_and_passes():
+    ts, f = contact_force(0.0)
+    result, metrics = force_contact_lag_at_contacts(ts, f, np.zeros(0, dtype=np.int64), P)
+    assert result.passed and result.value is None and metrics["contacts"] == []
+    assert result.detail == "lag not measured: no finger contact (correlation 0.00)"
+
+
+def test_force_stream_not_covering_the_contact_is_not_measured():
+    ts, f = contact_force(0.0)
+    result, metrics = force_contact_lag_at_contacts(ts, f, np.array([ts[-1] + 10**9]), P)
+    assert result.passed and result.value is None and metrics["reason"] == REASON_NO_OVERLAP
 
 
 def camera_case(lag: float, camera_hz: float = 30.0):
@@ -249,10 +324,16 @@ def test_camera_in_sync_passes_with_zero_steps():
     assert "(0 control steps at 10 Hz), within 50 ms" in result.detail
 
 
-def test_force_lag_beyond_the_window_is_flagged_at_the_limit():
-    f = smooth_noise(5, cutoff_hz=0.5)
-    ft_ns, vis_ns = stamps(1000.0, 10.0), stamps(30.0, 10.0)
-    result, metrics = force_contact_lag_check(ft_ns, f(secs(ft_ns) - 0.4), vis_ns, f(secs(vis_ns)), P)
-    assert not result.passed and result.value == pytest.approx(P.max_lag_s)
-    assert metrics["reason"] == REASON_AT_LIMIT
-    assert result.detail.startswith("force-torque lags the visible contact by 300 ms (at least: the max_lag_s limit): ")
+def test_camera_delay_beyond_the_arm_response_is_judged():
+    # the camera lags the command by 170 ms; the arm itself follows the command by 140 ms
+    result, metrics = camera_action_lag_check(*camera_case(0.17), P, robot_lag_s=0.14, camera="rgb_primary")
+    assert metrics["lag_s"] == pytest.approx(0.17, abs=2e-3) and metrics["lag_steps"] == 2
+    assert result.value == pytest.approx(0.03, abs=2e-3) and metrics["camera_delay_s"] == result.value
+    assert metrics["robot_lag_s"] == 0.14 and result.passed
+    assert result.detail == (
+        f"rgb_primary lags the commanded motion by {metrics['lag_s'] * 1000:.0f} ms (2 control steps at 10 Hz); "
+        f"the arm itself follows the command by 140 ms, so rgb_primary lags the arm by {result.value * 1000:.0f} ms, "
+        f"within 50 ms (correlation {metrics['correlation']:.2f})"
+    )
+    late, _ = camera_action_lag_check(*camera_case(0.25), P, robot_lag_s=0.11)
+    assert not late.passed and late.value == pytest.approx(0.14, abs=2e-3)

@@ -1,4 +1,4 @@
-"""Consistency checks composed over an episode's cameras (not yet a pipeline stage)."""
+"""Consistency checks composed over an episode's cameras and sensors, on the reference rig and simulated faults."""
 
 from __future__ import annotations
 
@@ -6,24 +6,33 @@ from pathlib import Path
 
 import pytest
 
-from tasks.config import ConsistencyConfig
-from tasks.consistency import consistency_checks, params
-from tasks.offline import prepare
+from tasks.offline import check_consistency, prepare, soft_fault_checks
+from tasks.simulate import SOFT_FAULTS
 
 
 def _checks(path: Path, calib_root: Path):
-    p = prepare(path, calib_root)
-    projection, geometry = params(ConsistencyConfig())  # the shipped defaults
-    return consistency_checks(p.aligned, p.robot, p.calib, projection=projection, geometry=geometry).checks
+    return check_consistency(prepare(path, calib_root)).checks  # the shipped defaults
 
 
 def test_reference_rig_is_consistent(reference_rig: Path):
     for path in sorted((reference_rig / "raw").glob("*/*.h5")):
         checks = _checks(path, reference_rig / "calib")
-        assert {"ee_projection.rgb_primary", "depth_fk.depth_primary"} <= set(checks), path.name
+        expected = {
+            "force_contact_lag",
+            "camera_action_lag.rgb_primary",
+            "ee_projection.rgb_primary",
+            "joint_offset.rgb_primary",
+            "depth_fk.depth_primary",
+            "joint_ee_velocity.depth_primary",
+        }
+        assert expected <= set(checks), path.name
         assert all(c.passed for c in checks.values()), (path.name, {k: c.value for k, c in checks.items()})
+        assert all(checks[k].value is not None for k in expected), path.name  # every check measured something
         assert checks["ee_projection.rgb_primary"].value < 5.0  # px, on 256x256 (measured ~3.4)
         assert checks["depth_fk.depth_primary"].value < 0.02  # m (measured ~0.016)
+        assert abs(checks["force_contact_lag"].value) < 0.015  # s (measured -12 and -1 ms)
+        assert checks["joint_offset.rgb_primary"].value < 0.0012  # share of the diagonal (measured 0.10%)
+        assert checks["joint_ee_velocity.depth_primary"].value < 0.1  # |gain - 1|
 
 
 @pytest.fixture(scope="module")
@@ -50,3 +59,43 @@ def test_clean_simulated_episode_passes_and_depth_bias_is_flagged(sim):
             assert checks["ee_projection.rgb_primary"].value < 1.0 and depth.value < 0.01
             seen.add("clean")
     assert seen == {"depth_bias", "clean"}
+
+
+@pytest.fixture(scope="module")
+def soft_faults(tmp_path_factory) -> list[tuple[list[str], dict]]:
+    """Two rounds of every soft fault at the simulator's default magnitudes and image size, plus clean ones."""
+    from tasks.simulate import simulate
+
+    out = []
+    for seed in (21, 22):
+        root = tmp_path_factory.mktemp(f"soft{seed}")
+        labels = simulate(root, episodes=len(SOFT_FAULTS) + 2, seed=seed, faults=",".join(SOFT_FAULTS))
+        for stem, truth in labels["episodes"].items():
+            checks = soft_fault_checks(next((root / "raw").rglob(f"{stem}.h5")), root / "calib")
+            out.append((truth["faults"], checks))
+    return out
+
+
+def test_every_soft_fault_is_flagged_by_its_check_and_clean_episodes_are_not(soft_faults):
+    caught: dict[str, int] = {}
+    for faults, checks in soft_faults:
+        failed = sorted(k for k, c in checks.items() if not c.passed)
+        if not faults:
+            assert failed == [], {k: checks[k].value for k in failed}
+            caught["clean"] = caught.get("clean", 0) + 1
+            continue
+        (fault,) = faults
+        named = SOFT_FAULTS[fault]
+        assert any(k.split(".")[0] == named for k in failed), (fault, {k: c.value for k, c in checks.items()})
+        caught[fault] = caught.get(fault, 0) + 1
+    assert caught == {**{f: 2 for f in SOFT_FAULTS}, "clean": 4}
+
+
+def test_check_values_on_faults_are_the_injected_sizes(soft_faults):
+    for faults, checks in soft_faults:
+        if faults == ["ft_lag"]:  # 60 ms injected; the fingers stop ~5 ms after first touch
+            assert 0.050 < checks["force_contact_lag"].value < 0.062
+        elif faults == ["joint_offset"]:
+            assert checks["joint_offset.rgb_primary"].value > 0.0014
+        elif not faults:
+            assert abs(checks["force_contact_lag"].value) < 0.01

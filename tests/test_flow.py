@@ -16,6 +16,8 @@ import yaml
 from flows.build import run_build
 from tasks.paths import DEFAULT_PIPELINE
 from tasks.raw_format import read_raw_episode, write_raw_episode
+from tasks.simulate import SOFT_FAULTS
+from tasks.vocab import CONSISTENCY_CHECKS
 
 pytestmark = pytest.mark.flow
 PER_EPISODE = ("ingest", "validate", "align", "kinematics", "consistency", "process")
@@ -366,8 +368,33 @@ def test_soft_faults_flagged_with_values_and_previews(sim: Path, first: dict):
     assert got["checks"]["depth_fk.depth_primary"]["value"] > 0.02
     clock = by[next(s for s, v in labels.items() if v["faults"] == ["camera_clock"])]
     assert clock["status"] == "flagged" and not clock["checks"]["causality"]["passed"]
+    for fault, check in SOFT_FAULTS.items():  # every soft fault: flagged by its check, with the value
+        got = by[next(s for s, v in labels.items() if v["faults"] == [fault])]
+        failed = [n for n, c in got["checks"].items() if not c["passed"] and n.split(".")[0] == check]
+        assert got["status"] == "flagged" and failed, (fault, got["checks"])
+        assert all(got["checks"][n]["value"] is not None for n in failed)
+    lag = by[next(s for s, v in labels.items() if v["faults"] == ["ft_lag"])]["checks"]["force_contact_lag"]
+    assert 0.05 < lag["value"] < 0.062  # 60 ms injected
     clean = [s for s, v in labels.items() if not v["faults"]]
-    assert all(by[s]["checks"]["ee_projection.rgb_primary"]["passed"] for s in clean)
+    for s in clean:
+        consistency = {n: c for n, c in by[s]["checks"].items() if n.split(".")[0] in CONSISTENCY_CHECKS}
+        assert {"force_contact_lag", "camera_action_lag.rgb_primary", "joint_offset.rgb_primary"} <= set(consistency)
+        assert all(c["passed"] for c in consistency.values()), consistency
+        # the camera-action lag is reported for every episode, in s and whole steps
+        cam = by[s]["consistency"]["camera_action_lag.rgb_primary"]
+        assert cam["lag_steps"] == round(cam["lag_s"] * 10) and cam["robot_lag_s"] is not None
+    # ... and the values travel with the exported episode
+    export = first["out"] / "export" / first["report"]["dataset"] / first["report"]["version"]
+    with h5py.File(export / "hdf5" / by[clean[0]]["split"] / f"{clean[0]}.h5", "r") as f:
+        meta = json.loads(f["metadata"][()])["consistency"]
+    report_checks = by[clean[0]]["checks"]
+    for name, entry in meta.items():
+        assert entry["value"] == report_checks[name]["value"] and entry["passed"] is True
+    assert (
+        meta["camera_action_lag.rgb_primary"]["lag_steps"]
+        == by[clean[0]]["consistency"]["camera_action_lag.rgb_primary"]["lag_steps"]
+    )
+    assert meta["joint_offset.rgb_primary"]["joint"].startswith("panda_joint")
     export = first["out"] / "export" / first["report"]["dataset"] / first["report"]["version"]
     import csv
 

@@ -50,7 +50,7 @@ SOFT_FAULTS: dict[str, str] = {
     "extrinsic_drift": Check.EE_PROJECTION.value,
     "ft_lag": Check.FORCE_CONTACT_LAG.value,
     "depth_bias": Check.DEPTH_FK.value,
-    "joint_offset": Check.EE_PROJECTION.value,
+    "joint_offset": Check.JOINT_OFFSET.value,
     "camera_clock": Check.CAUSALITY.value,
 }
 #: Faults that need an RGB-D rig (depth, and an rgb_primary with a device clock: rig-a and rig-b).
