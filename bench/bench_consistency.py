@@ -6,7 +6,7 @@ type, the share of its episodes each check flags, the share any check flags (rec
 share of clean episodes flagged (false positives), then each check's values on clean vs faulted
 episodes. Never asserts. The targets (issue 4): recall >= 95% for every fault type, false
 positives <= 2% on clean episodes, over >= 100 episodes.
-Run: .venv/bin/python bench/bench_consistency.py [--seeds 5] [--episodes 35] [--image-size 96]
+Run: .venv/bin/python bench/bench_consistency.py [--seeds 6] [--episodes 35] [--image-size 96]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from tasks.simulate import SOFT_FAULTS, simulate
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--episodes", type=int, default=35, help="per seed (rounds of every soft fault plus 2 clean)")
     ap.add_argument("--image-size", type=int, default=96, help="the simulator's default")
     ap.add_argument("--projection-frac", type=float, help="override consistency.projection_max_median_frac")
@@ -76,14 +76,14 @@ def main() -> None:
         by_named = f"{sum(named in s for s in per) / len(per):9.1%}" if named else f"{'':9s}"
         label = "  <- false-positive rate" if kind == "clean" else ""
         print(f"{kind:18s}{len(per):4d}{cells}{anyf:9.1%}{by_named}{label}")
-    print("\n|value| on clean episodes vs the faulted ones each check targets: median [max] / median [min]")
-    for kind, named in SOFT_FAULTS.items():
-        clean_v, fault_v = values["clean"].get(named, []), values[kind].get(named, [])
-        if clean_v and fault_v:
-            print(
-                f"{named:20s} clean {np.median(clean_v):.4g} [{max(clean_v):.4g}]   "
-                f"{kind} {np.median(fault_v):.4g} [{min(fault_v):.4g}]"
-            )
+    print("\n|value| per check on clean episodes, and on each fault it mostly flags: median [max] / median [min]")
+    for check in checks:
+        clean_v = values["clean"].get(check, [])
+        caught = [k for k in SOFT_FAULTS if flags.get(k) and sum(check in s for s in flags[k]) > len(flags[k]) / 2]
+        if not clean_v or not caught:
+            continue
+        parts = [f"{k} {np.median(values[k][check]):.4g} [{min(values[k][check]):.4g}]" for k in caught]
+        print(f"{check:20s} clean {np.median(clean_v):.4g} [{max(clean_v):.4g}]   " + "   ".join(parts))
 
 
 if __name__ == "__main__":

@@ -49,7 +49,8 @@ consistency:                     # failed checks flag the episode for review (re
   joint_offset_max_explained_frac: 0.0014  # image motion one joint's encoder offset explains, share of the
                                        # diagonal (bench: clean sim <= 0.11%, reference rig 0.10%, 0.05 rad offsets >= 0.18%)
   force_lag_max_s: 0.03                # force onset vs the fingers' contact (clean sim -3..-6 ms, reference -11..-1 ms)
-  camera_delay_max_s: 0.1              # camera motion behind the arm's, beyond the arm's own response to commands
+  camera_delay_max_s: 0.05             # the camera's own delay: its motion behind the commanded motion, less the
+                                       # arm's response (half a 10 Hz step; clean sim <= 30 ms, 80 ms clock error seen as 78-82)
   velocity_max_rel_error: 0.25         # J(q) qd vs the seen marker's motion (depth back-projected): median
   velocity_min_speed_mps: 0.05
   depth_max_error_m: 0.02              # depth vs FK: median distance

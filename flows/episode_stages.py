@@ -11,7 +11,8 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 | align      | ingest key, ``alignment`` config, required streams, clock offsets, depth scales,       |
 |            | FT zero offset                                                                         |
 | kinematics | align key, URDF sha256, ee frame, robot.yaml sha256, ``kinematics`` + ``features`` config |
-| consistency| align, kinematics keys, calibration cameras + gripper marker, ``consistency`` config     |
+| consistency| align, kinematics keys, calibration cameras + gripper marker + force-torque,           |
+|            | ``consistency`` config                                                                 |
 | process    | all the keys above, modality spec, calibration sha256 (provenance)                     |
 """
 

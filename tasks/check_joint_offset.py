@@ -206,5 +206,8 @@ def joint_offset_check(
     )
     detail = summary
     if not passed:
-        detail += f"; check {joint}'s encoder offset / zero position, or the URDF's joint origins"
+        detail += (
+            f"; check {joint}'s encoder offset / zero position, or the URDF's joint origins "
+            f"(when ee_projection.{camera} fails too, a moved camera explains it better: check its T_base_camera)"
+        )
     return CheckOutcome(CheckResult(name, passed, value, thr, sev, detail), metrics)

@@ -50,6 +50,8 @@ class LagParams:
         force_lag_threshold_s: Largest |lag| of force-torque vs the visible contact that passes.
         camera_lag_threshold_s: Largest |lag| of a camera vs the commanded motion that passes (beyond the
             robot's own response when that is given).
+        camera_min_judged_correlation: A camera lag whose correlation peak is below this is reported but
+            never flags (a weak motion proxy, e.g. frame differences of a wrist camera).
         contact_half_window_s: Half-width of the window around each finger contact the force is read in.
         contact_baseline_s: The first part of that window, where the free-space force level and spread are taken.
         contact_smooth_s: Median filter applied to the force before the departure is measured.
@@ -63,6 +65,7 @@ class LagParams:
     min_correlation: float = 0.3
     force_lag_threshold_s: float = 0.03
     camera_lag_threshold_s: float = 0.05
+    camera_min_judged_correlation: float = 0.7
     contact_half_window_s: float = 0.3
     contact_baseline_s: float = 0.12
     contact_smooth_s: float = 0.015
@@ -393,7 +396,8 @@ def camera_action_lag_check(
 
     Returns:
         The result (value: the camera's delay in s, ``lag_s - robot_lag_s`` (or ``lag_s``), None when
-        not measured; flagged when ``|value| > camera_lag_threshold_s``) and metrics ``lag_s``,
+        not measured; flagged when ``|value| > camera_lag_threshold_s`` and the correlation is at least
+        ``camera_min_judged_correlation``) and metrics ``lag_s``,
         ``correlation``, ``reason``, ``lag_steps`` (``round(lag_s * control_hz)``, None without a
         lag), ``control_hz``, ``robot_lag_s`` and ``camera_delay_s``.
     """
@@ -413,6 +417,15 @@ def camera_action_lag_check(
             )
     remedy = f"check cameras.{camera}.clock_offset_ns in the calibration and the camera's frame timestamps"
     result, metrics = _lag_result(Check.CAMERA_ACTION_LAG, judged, params.camera_lag_threshold_s, summary, remedy)
+    if est.lag_s is not None and est.correlation < params.camera_min_judged_correlation:
+        # a weakly correlated motion proxy measures a lag, but is not evidence enough to flag on
+        detail = (
+            f"{summary} (correlation {est.correlation:.2f}, below {params.camera_min_judged_correlation:g}: "
+            "reported, not judged)"
+        )
+        result = CheckResult(
+            Check.CAMERA_ACTION_LAG, True, judged.lag_s, params.camera_lag_threshold_s, Severity.FLAG, detail
+        )
     metrics.update(
         lag_s=est.lag_s,
         lag_steps=steps,

@@ -113,7 +113,7 @@ class ConsistencyConfig(_Strict):
     )
     force_lag_max_s: float = Field(0.03, gt=0, description="force onset vs finger contact: largest |lag|, s")
     camera_delay_max_s: float = Field(
-        0.1, gt=0, description="camera motion vs the arm's (commanded motion minus the arm's response): |delay|, s"
+        0.05, gt=0, description="camera motion vs the arm's (commanded motion minus the arm's response): |delay|, s"
     )
     velocity_max_rel_error: float = Field(0.25, gt=0, description="J(q) qd vs the seen marker motion: median")
     velocity_min_speed_mps: float = Field(0.05, ge=0, description="slower steps are left out of the velocity check")

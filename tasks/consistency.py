@@ -170,10 +170,11 @@ def image_motion(frames: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.n
         t_ns: (F,) int64 capture times.
 
     Returns:
-        ``(mid_ns (F-1,), motion (F-1,))`` in grey levels per frame pair.
+        ``(mid_ns (F-1,), motion (F-1,))`` in grey levels per second (the change over each pair's time).
     """
     grey = frames.astype(np.float32).mean(axis=3)  # (F, H, W)
-    motion = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2))  # (F-1,)
+    dt = np.maximum(np.diff(t_ns).astype(np.float64), 1.0) / NS_PER_S  # (F-1,) frames are not evenly spaced
+    motion = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2)) / dt  # (F-1,) grey levels per second
     mid = t_ns[:-1] + (t_ns[1:] - t_ns[:-1]) // 2  # (F-1,)
     return mid, motion.astype(np.float64)
 
@@ -186,22 +187,6 @@ def _force_lag(aligned: AlignedEpisode, p: ConsistencyParams) -> tuple[CheckResu
     grasps = grasp_events_native(width.timestamps_ns, w, aligned.timestamps_ns, **p.grasp)
     contacts = finger_contact_times(width.timestamps_ns, w, grasps.close_ns)  # (K,)
     return force_contact_lag_at_contacts(ft.timestamps_ns, ft.data[:, :3], contacts, p.lag)
-
-
-def _robot_lag_s(aligned: AlignedEpisode, robot: RobotModel, lag: LagParams) -> tuple[float | None, Any]:
-    """How far the measured arm motion follows the commanded one (the controller's response)."""
-    cmd = aligned.actions.get("joint_positions_cmd")
-    if cmd is None:
-        return None, None
-    steps = np.flatnonzero(cmd.valid)  # (T',)
-    _, first = np.unique(cmd.source_index[steps], return_index=True)
-    steps = steps[np.sort(first)]  # each command once
-    cmd_ns = aligned.timestamps_ns[steps] - cmd.staleness_ns[steps]  # when each command was sent
-    cmd_speed = ee_speed(robot, cmd.data[steps], cmd_ns)  # (T',)
-    nat = aligned.native["joint_positions"]
-    meas = ee_speed(robot, nat.data, nat.timestamps_ns)  # (N,)
-    est = estimate_lag(cmd_ns, cmd_speed, nat.timestamps_ns, meas, lag)
-    return est.lag_s, (cmd_ns, cmd_speed)
 
 
 def consistency_checks(
@@ -219,29 +204,15 @@ def consistency_checks(
     if force is not None:
         checks[Check.FORCE_CONTACT_LAG.value], metrics[Check.FORCE_CONTACT_LAG.value] = force
 
-    robot_lag, command = _robot_lag_s(aligned, robot, p.lag)
-    if command is not None:
-        for name in calib.cameras:
-            if name not in aligned.observations or aligned.observations[name].data.ndim != 4:
-                continue
-            steps = distinct_frames(aligned, name)
-            if steps.size < 3:
-                continue
-            t_ns, _ = frame_times_ns(aligned, name)
-            mid, motion = image_motion(aligned.observations[name].data[steps], t_ns[steps])
-            key = f"{Check.CAMERA_ACTION_LAG.value}.{name}"
-            checks[key], metrics[key] = camera_action_lag_check(
-                mid, motion, *command, p.lag, control_hz=aligned.control_hz, camera=name, robot_lag_s=robot_lag
-            )
-
+    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # static camera -> steps, seen, times
+    views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera -> frames, projected, seen
     marker = calib.gripper_marker
     if marker is None or marker.type != "color":
         metrics["skipped"] = "no color gripper_marker in the calibration: marker checks not run"
+        _camera_lags(aligned, robot, calib, None, seen_by, p, checks, metrics)
         return ConsistencyResult(checks, metrics, previews)
     center = np.asarray(marker.center_in_ee_frame, dtype=np.float64)
     radius = float((getattr(marker, "shape", None) or {}).get("sphere_radius_m", 0.0))
-    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # static camera -> steps, seen, times
-    views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera -> frames, projected, seen
     for name, cam in calib.cameras.items():
         if not isinstance(cam, CameraCalib) or name not in aligned.observations:
             continue
@@ -288,6 +259,7 @@ def consistency_checks(
             p.joint_offset,
             camera=name,
         )
+    _camera_lags(aligned, robot, calib, center, seen_by, p, checks, metrics)
     for name, dcal in calib.cameras.items():
         if not isinstance(dcal, DepthCalib) or name not in aligned.observations:
             continue
@@ -314,6 +286,80 @@ def consistency_checks(
         if camera is not None:
             previews[key] = worst_frame_preview(*views[camera])
     return ConsistencyResult(checks, metrics, previews)
+
+
+def _camera_lags(
+    aligned: AlignedEpisode,
+    robot: RobotModel,
+    calib: Calibration,
+    center: np.ndarray | None,
+    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    p: ConsistencyParams,
+    checks: dict[str, CheckResult],
+    metrics: dict[str, Any],
+) -> None:
+    """``camera_action_lag.<camera>`` for every colour camera, when the episode has joint commands.
+
+    A static camera that sees the gripper marker is judged on the marker itself: its image speed
+    against the image speed of the marker placed by FK of the *commanded* joints, the same quantity
+    on both sides. Other cameras (the wrist camera, no marker) use their frame-difference motion
+    against the commanded ee speed.
+    """
+    cmd = aligned.actions.get("joint_positions_cmd")
+    if cmd is None:
+        return
+    steps = np.flatnonzero(cmd.valid)  # (T',)
+    _, first = np.unique(cmd.source_index[steps], return_index=True)
+    steps = steps[np.sort(first)]  # each command once
+    cmd_ns = aligned.timestamps_ns[steps] - cmd.staleness_ns[steps]  # when each command was sent
+    q_cmd = cmd.data[steps]  # (C, n)
+    nat = aligned.native["joint_positions"]
+    robot_lag = estimate_lag(
+        cmd_ns, ee_speed(robot, q_cmd, cmd_ns), nat.timestamps_ns, ee_speed(robot, nat.data, nat.timestamps_ns), p.lag
+    ).lag_s
+    for name, cam in calib.cameras.items():
+        if not isinstance(cam, CameraCalib) or name not in aligned.observations:
+            continue
+        if name in seen_by and center is not None:
+            _, seen, t_ns = seen_by[name]
+            T_ee = robot.frame_poses(q_cmd)  # (C, 4, 4)
+            pts = marker_points_in_camera(T_ee[:, :3, :3] @ center + T_ee[:, :3, 3], np.asarray(cam.T_base_camera))
+            cam_ns, cam_motion = image_speed(seen, t_ns)
+            act_ns, act_motion = image_speed(project_points(pts, cam.K, cam.dist), cmd_ns)
+        else:
+            frame_steps = distinct_frames(aligned, name)
+            if frame_steps.size < 3:
+                continue
+            t_ns, _ = frame_times_ns(aligned, name)
+            cam_ns, cam_motion = image_motion(aligned.observations[name].data[frame_steps], t_ns[frame_steps])
+            act_ns, act_motion = cmd_ns, ee_speed(robot, q_cmd, cmd_ns)
+        key = f"{Check.CAMERA_ACTION_LAG.value}.{name}"
+        checks[key], metrics[key] = camera_action_lag_check(
+            cam_ns,
+            cam_motion,
+            act_ns,
+            act_motion,
+            p.lag,
+            control_hz=aligned.control_hz,
+            camera=name,
+            robot_lag_s=robot_lag,
+        )
+        metrics[key]["signal"] = "marker image speed" if name in seen_by and center is not None else "frame difference"
+
+
+def image_speed(uv: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Speed of a pixel track between consecutive samples, at their midpoints (NaN where a side is missing).
+
+    Args:
+        uv: (F, 2) pixel positions, NaN rows where not seen.
+        t_ns: (F,) int64 times.
+
+    Returns:
+        ``(mid_ns (F-1,), speed (F-1,))`` in px/s.
+    """
+    dt = np.maximum(np.diff(t_ns).astype(np.float64), 1.0) / NS_PER_S  # (F-1,)
+    speed = np.linalg.norm(np.diff(uv, axis=0), axis=1) / dt  # (F-1,)
+    return t_ns[:-1] + (t_ns[1:] - t_ns[:-1]) // 2, speed
 
 
 def _preview_camera(key: str, calib: Calibration, views: dict[str, Any]) -> str | None:

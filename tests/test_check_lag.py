@@ -337,3 +337,11 @@ def test_camera_delay_beyond_the_arm_response_is_judged():
     )
     late, _ = camera_action_lag_check(*camera_case(0.25), P, robot_lag_s=0.11)
     assert not late.passed and late.value == pytest.approx(0.14, abs=2e-3)
+
+
+def test_weakly_correlated_camera_lag_is_reported_not_judged():
+    strict = LagParams(camera_min_judged_correlation=1.01)  # no estimate is that good
+    result, metrics = camera_action_lag_check(*camera_case(0.25), strict, robot_lag_s=0.11, camera="rgb_wrist")
+    assert result.passed and result.value == pytest.approx(0.14, abs=2e-3)
+    assert metrics["camera_delay_s"] == result.value and metrics["lag_steps"] == 2
+    assert result.detail.endswith("below 1.01: reported, not judged)")

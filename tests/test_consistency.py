@@ -99,3 +99,20 @@ def test_check_values_on_faults_are_the_injected_sizes(soft_faults):
             assert checks["joint_offset.rgb_primary"].value > 0.0014
         elif not faults:
             assert abs(checks["force_contact_lag"].value) < 0.01
+
+
+def test_image_motion_is_per_second_and_image_speed_tracks_pixels():
+    import numpy as np
+
+    from tasks.consistency import image_motion, image_speed
+
+    t = np.array([0, 100, 300], dtype=np.int64) * 1_000_000  # a dropped frame between the 2nd and 3rd
+    frames = np.zeros((3, 4, 4, 3), dtype=np.uint8)
+    frames[1] += 10
+    frames[2] += 30  # +10 grey levels per 100 ms throughout
+    mid, motion = image_motion(frames, t)
+    np.testing.assert_array_equal(mid, [50_000_000, 200_000_000])
+    np.testing.assert_allclose(motion, [100.0, 100.0])  # grey levels per second, the gap does not double it
+    uv = np.array([[0.0, 0.0], [3.0, 4.0], [np.nan, np.nan]])
+    mid, speed = image_speed(uv, t)
+    assert speed[0] == pytest.approx(50.0) and np.isnan(speed[1])
