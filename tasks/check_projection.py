@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from tasks.calibration import MarkerCalib
 from tasks.validate_timing import CheckOutcome, CheckResult, fmt
 from tasks.vocab import Check, Mount, Severity
 
@@ -166,6 +167,76 @@ def detect_markers(
     return seen
 
 
+def detect_aruco(rgb: np.ndarray, dictionary: str, marker_id: int) -> np.ndarray | None:
+    """Find one ArUco tag: the image of its centre, where the diagonals of its four corners cross.
+
+    The diagonals' intersection is the exact perspective image of the square's centre (the mean of
+    the corners is not, under perspective).
+
+    Args:
+        rgb: (H, W, 3) uint8 image in RGB order.
+        dictionary: OpenCV predefined dictionary name, e.g. ``DICT_4X4_50``.
+        marker_id: The tag's id in that dictionary.
+
+    Returns:
+        (2,) float64 pixel (u, v), or None when the tag is not found.
+    """
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)  # (H, W)
+    detector = cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), cv2.aruco.DetectorParameters())
+    corners, ids, _ = detector.detectMarkers(grey)
+    if ids is None:
+        return None
+    for c, i in zip(corners, ids.ravel(), strict=True):
+        if int(i) == int(marker_id):
+            p0, p1, p2, p3 = c.reshape(4, 2).astype(np.float64)  # (2,) each, clockwise from top-left
+            d1, d2 = p2 - p0, p3 - p1
+            A = np.stack([d1, -d2], axis=1)  # (2, 2): p0 + a d1 = p1 + b d2
+            if abs(np.linalg.det(A)) < 1e-9:
+                return (p0 + p1 + p2 + p3) / 4.0
+            a, _ = np.linalg.solve(A, p1 - p0)
+            return p0 + a * d1
+    return None
+
+
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """OpenCV's predefined ArUco dictionary by name; a ValueError lists the valid names."""
+    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
+    if not isinstance(code, int):
+        names = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
+        raise ValueError(f"unknown ArUco dictionary '{name}'; OpenCV knows {', '.join(names)}")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def detect_gripper_markers(frames: np.ndarray, marker: MarkerCalib, *, min_pixels: int) -> np.ndarray:
+    """The calibration's gripper marker in every frame: a colour blob (HSV range) or an ArUco tag.
+
+    Args:
+        frames: (T, H, W, 3) uint8 RGB.
+        marker: The calibration's ``gripper_marker``.
+        min_pixels: Smallest colour blob that counts (colour markers only).
+
+    Returns:
+        (T, 2) float64 pixels, NaN rows where the marker was not found.
+    """
+    if marker.type == "color":
+        return detect_markers(frames, marker.hsv_low, marker.hsv_high, min_pixels=min_pixels)
+    aruco_dictionary(str(marker.dictionary))  # fail once, with the names, on a bad dictionary
+    seen = np.full((frames.shape[0], 2), np.nan)  # (T, 2)
+    for t in range(frames.shape[0]):
+        c = detect_aruco(frames[t], str(marker.dictionary), int(marker.id))
+        if c is not None:
+            seen[t] = c
+    return seen
+
+
+def marker_description(marker: MarkerCalib, min_pixels: int) -> tuple[str, str]:
+    """How the marker is looked for, and which calibration keys to check when it is not found."""
+    if marker.type == "color":
+        looked = f"a marker blob of >= {min_pixels} px in HSV {list(marker.hsv_low)}-{list(marker.hsv_high)}"
+        return looked, "gripper_marker hsv_low/hsv_high"
+    return f"ArUco tag {marker.id} of {marker.dictionary}", "gripper_marker dictionary/id"
+
+
 def _pose_hint(camera: str, mount: Mount | str | None) -> str:
     if mount is None:
         return f"check {camera}'s T_base_camera / T_ee_camera in the calibration"
@@ -179,8 +250,7 @@ def ee_projection_check(
     T_base_camera: np.ndarray,
     K: np.ndarray,
     dist: Sequence[float] | np.ndarray,
-    hsv_low: Sequence[int],
-    hsv_high: Sequence[int],
+    marker: MarkerCalib,
     params: ProjectionParams,
     *,
     camera: str,
@@ -195,8 +265,7 @@ def ee_projection_check(
         T_base_camera: (T, 4, 4) camera pose per frame (see ``camera_poses``) or one (4, 4).
         K: (3, 3) intrinsics.
         dist: [k1, k2, p1, p2, k3].
-        hsv_low: marker HSV lower bound (OpenCV 8-bit).
-        hsv_high: marker HSV upper bound.
+        marker: the calibration's gripper marker (colour range or ArUco tag).
         params: limits.
         camera: stream name, for the detail.
         mount: the camera's mount, to name the right calibration key (None names both).
@@ -214,7 +283,7 @@ def ee_projection_check(
     inside = np.isfinite(uv).all(axis=1)  # (T,)
     inside[inside] = (uv[inside] >= -0.5).all(axis=1) & (uv[inside, 0] < w - 0.5) & (uv[inside, 1] < h - 0.5)
     if seen is None:
-        seen = detect_markers(frames, hsv_low, hsv_high, min_pixels=params.min_marker_pixels)  # (T, 2)
+        seen = detect_gripper_markers(frames, marker, min_pixels=params.min_marker_pixels)  # (T, 2)
     detected = np.isfinite(seen).all(axis=1)  # (T,)
     usable = inside & detected  # (T,)
     err = np.full(n_frames, np.nan)  # (T,)
@@ -236,12 +305,12 @@ def ee_projection_check(
         "worst_error_px": None,
     }
     if n_use < params.min_visible_frames:
+        looked, keys = marker_description(marker, params.min_marker_pixels)
         why = (
             f"{camera}: could not run: only {n_use} usable frame(s), need {params.min_visible_frames} "
             f"({int(inside.sum())} of {n_frames} frames project the marker inside the image, "
-            f"{int(detected.sum())} detect a marker blob of >= {params.min_marker_pixels} px "
-            f"in HSV {list(hsv_low)}-{list(hsv_high)}); if the gripper is in view, check gripper_marker "
-            f"hsv_low/hsv_high and center_in_ee_frame, and {_pose_hint(camera, mount)}"
+            f"{int(detected.sum())} detect {looked}); if the gripper is in view, check {keys} "
+            f"and center_in_ee_frame, and {_pose_hint(camera, mount)}"
         )
         return CheckOutcome(CheckResult(Check.EE_PROJECTION, True, None, threshold, Severity.FLAG, why), metrics)
     good = err[usable]  # (n_use,)

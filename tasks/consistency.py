@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from tasks.calibration import Calibration, CameraCalib, DepthCalib
+from tasks.calibration import Calibration, CameraCalib, DepthCalib, MarkerCalib
 from tasks.check_geometry import GeometryParams, depth_fk_check, joint_ee_velocity_check, marker_track_from_depth
 from tasks.check_joint_offset import JointOffsetParams, joint_offset_check
 from tasks.check_lag import (
@@ -34,7 +34,7 @@ from tasks.check_lag import (
 from tasks.check_projection import (
     ProjectionParams,
     camera_poses,
-    detect_markers,
+    detect_gripper_markers,
     ee_projection_check,
     marker_points_in_camera,
     project_points,
@@ -207,78 +207,20 @@ def consistency_checks(
     seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # static camera -> steps, seen, times
     views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera -> frames, projected, seen
     marker = calib.gripper_marker
-    if marker is None or marker.type != "color":
-        metrics["skipped"] = "no color gripper_marker in the calibration: marker checks not run"
+    if marker is None:
+        metrics["skipped"] = "no gripper_marker in the calibration: marker checks not run"
         _camera_lags(aligned, robot, calib, None, seen_by, p, checks, metrics)
         return ConsistencyResult(checks, metrics, previews)
     center = np.asarray(marker.center_in_ee_frame, dtype=np.float64)
     radius = float((getattr(marker, "shape", None) or {}).get("sphere_radius_m", 0.0))
     for name, cam in calib.cameras.items():
-        if not isinstance(cam, CameraCalib) or name not in aligned.observations:
-            continue
-        t_ns, valid = frame_times_ns(aligned, name)
-        frames = aligned.observations[name].data[valid]  # (F, H, W, 3)
-        q = joints_at(aligned, t_ns[valid])  # (F, n)
-        T_base_ee, marker_base = _marker(robot, q, center)
-        fixed = cam.T_base_camera if cam.mount.value == "static" else cam.T_ee_camera
-        T_base_cam = camera_poses(cam.mount, T_base_ee, np.asarray(fixed, dtype=np.float64))  # (F, 4, 4)
-        seen = detect_markers(frames, marker.hsv_low, marker.hsv_high, min_pixels=p.projection.min_marker_pixels)
-        result, m = ee_projection_check(
-            frames,
-            marker_base,
-            T_base_cam,
-            np.asarray(cam.K),
-            np.asarray(cam.dist),
-            marker.hsv_low,
-            marker.hsv_high,
-            p.projection,
-            camera=name,
-            mount=cam.mount,
-            seen=seen,
-        )
-        key = f"{Check.EE_PROJECTION.value}.{name}"
-        checks[key], metrics[key] = result, m
-        uv_all = project_points(marker_points_in_camera(marker_base, T_base_cam), cam.K, cam.dist)  # (F, 2)
-        views[name] = (frames, uv_all, seen)
-        if cam.mount.value != "static":
-            continue
-        steps = np.flatnonzero(valid)  # (F,) steps of the rows above
-        once = np.isin(steps, distinct_frames(aligned, name))  # (F,) each frame once
-        seen_by[name] = (steps[once], seen[once], t_ns[steps[once]])
-        key = f"{Check.JOINT_OFFSET.value}.{name}"
-        checks[key], metrics[key] = joint_offset_check(
-            seen[once],
-            q[once],
-            joint_velocities_at(aligned, t_ns[steps[once]]),
-            robot,
-            center,
-            np.asarray(cam.T_base_camera, dtype=np.float64),
-            np.asarray(cam.K),
-            np.asarray(cam.dist),
-            frames.shape[1:3],
-            p.joint_offset,
-            camera=name,
-        )
+        if isinstance(cam, CameraCalib) and name in aligned.observations:
+            _marker_checks(aligned, robot, name, cam, marker, center, p, checks, metrics, views, seen_by)
     _camera_lags(aligned, robot, calib, center, seen_by, p, checks, metrics)
     for name, dcal in calib.cameras.items():
-        if not isinstance(dcal, DepthCalib) or name not in aligned.observations:
-            continue
-        cam = calib.cameras.get(dcal.aligned_to)
-        if not isinstance(cam, CameraCalib) or cam.mount.value != "static":
-            continue
-        t_ns, valid = frame_times_ns(aligned, name)
-        _, marker_base = _marker(robot, joints_at(aligned, t_ns[valid]), center)
-        K, T_cam = np.asarray(cam.K), np.asarray(cam.T_base_camera, dtype=np.float64)
-        depth = aligned.observations[name].data
-        result, m = depth_fk_check(depth[valid], K, T_cam, marker_base, p.geometry, surface_offset_m=radius)
-        checks[f"{Check.DEPTH_FK.value}.{name}"], metrics[f"{Check.DEPTH_FK.value}.{name}"] = result, m
-        if dcal.aligned_to in seen_by:
-            source = f"{dcal.aligned_to} marker back-projected with {name}"
-            result, m = _velocity_check(
-                aligned, robot, seen_by[dcal.aligned_to], depth, K, T_cam, center, radius, p, source
-            )
-            key = f"{Check.JOINT_EE_VELOCITY.value}.{name}"
-            checks[key], metrics[key] = result, m
+        cam = calib.cameras.get(dcal.aligned_to) if isinstance(dcal, DepthCalib) else None
+        if isinstance(cam, CameraCalib) and cam.mount.value == "static" and name in aligned.observations:
+            _depth_checks(aligned, robot, name, dcal.aligned_to, cam, center, radius, p, checks, metrics, seen_by)
     for key, result in checks.items():  # every failed check gets its camera's worst frame, FK marker drawn
         if result.passed:
             continue
@@ -286,6 +228,91 @@ def consistency_checks(
         if camera is not None:
             previews[key] = worst_frame_preview(*views[camera])
     return ConsistencyResult(checks, metrics, previews)
+
+
+def _marker_checks(
+    aligned: AlignedEpisode,
+    robot: RobotModel,
+    name: str,
+    cam: CameraCalib,
+    marker: MarkerCalib,
+    center: np.ndarray,
+    p: ConsistencyParams,
+    checks: dict[str, CheckResult],
+    metrics: dict[str, Any],
+    views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> None:
+    """``ee_projection.<camera>``, and for a static camera ``joint_offset.<camera>``; keeps what later checks reuse."""
+    t_ns, valid = frame_times_ns(aligned, name)
+    frames = aligned.observations[name].data[valid]  # (F, H, W, 3)
+    q = joints_at(aligned, t_ns[valid])  # (F, n)
+    T_base_ee, marker_base = _marker(robot, q, center)
+    fixed = cam.T_base_camera if cam.mount.value == "static" else cam.T_ee_camera
+    T_base_cam = camera_poses(cam.mount, T_base_ee, np.asarray(fixed, dtype=np.float64))  # (F, 4, 4)
+    K, dist = np.asarray(cam.K), np.asarray(cam.dist)
+    seen = detect_gripper_markers(frames, marker, min_pixels=p.projection.min_marker_pixels)
+    key = f"{Check.EE_PROJECTION.value}.{name}"
+    checks[key], metrics[key] = ee_projection_check(
+        frames,
+        marker_base,
+        T_base_cam,
+        K,
+        dist,
+        marker,
+        p.projection,
+        camera=name,
+        mount=cam.mount,
+        seen=seen,
+    )
+    views[name] = (frames, project_points(marker_points_in_camera(marker_base, T_base_cam), K, dist), seen)
+    if cam.mount.value != "static":
+        return
+    steps = np.flatnonzero(valid)  # (F,) steps of the rows above
+    once = np.isin(steps, distinct_frames(aligned, name))  # (F,) each frame once
+    seen_by[name] = (steps[once], seen[once], t_ns[steps[once]])
+    key = f"{Check.JOINT_OFFSET.value}.{name}"
+    checks[key], metrics[key] = joint_offset_check(
+        seen[once],
+        q[once],
+        joint_velocities_at(aligned, t_ns[steps[once]]),
+        robot,
+        center,
+        np.asarray(cam.T_base_camera, dtype=np.float64),
+        K,
+        dist,
+        frames.shape[1:3],
+        p.joint_offset,
+        camera=name,
+    )
+
+
+def _depth_checks(
+    aligned: AlignedEpisode,
+    robot: RobotModel,
+    name: str,
+    color: str,
+    cam: CameraCalib,
+    center: np.ndarray,
+    radius: float,
+    p: ConsistencyParams,
+    checks: dict[str, CheckResult],
+    metrics: dict[str, Any],
+    seen_by: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> None:
+    """``depth_fk.<depth>``, and ``joint_ee_velocity.<depth>`` when its colour camera tracked the marker."""
+    t_ns, valid = frame_times_ns(aligned, name)
+    _, marker_base = _marker(robot, joints_at(aligned, t_ns[valid]), center)
+    K, T_cam = np.asarray(cam.K), np.asarray(cam.T_base_camera, dtype=np.float64)
+    depth = aligned.observations[name].data
+    key = f"{Check.DEPTH_FK.value}.{name}"
+    checks[key], metrics[key] = depth_fk_check(depth[valid], K, T_cam, marker_base, p.geometry, surface_offset_m=radius)
+    if color in seen_by:
+        source = f"{color} marker back-projected with {name}"
+        key = f"{Check.JOINT_EE_VELOCITY.value}.{name}"
+        checks[key], metrics[key] = _velocity_check(
+            aligned, robot, seen_by[color], depth, K, T_cam, center, radius, p, source
+        )
 
 
 def _camera_lags(

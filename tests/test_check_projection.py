@@ -8,9 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
+from tasks.calibration import MarkerCalib
 from tasks.check_projection import (
     ProjectionParams,
     camera_poses,
+    detect_aruco,
+    detect_gripper_markers,
     detect_marker,
     ee_projection_check,
     marker_points_in_camera,
@@ -21,6 +24,7 @@ from tasks.vocab import Check, Mount, Severity
 MAGENTA = (235, 20, 190)  # RGB; OpenCV hue 156, and 144 with R and B swapped
 SWAPPED = (190, 20, 235)
 LOW, HIGH = (150, 120, 40), (165, 255, 255)  # takes 156, not 144
+MARKER = MarkerCalib(type="color", hsv_low=LOW, hsv_high=HIGH)
 W, H = 160, 120
 K = np.array([[180.0, 0.0, 79.5], [0.0, 180.0, 59.5], [0.0, 0.0, 1.0]])  # (3, 3)
 NO_DIST = np.zeros(5)
@@ -147,7 +151,7 @@ def test_check_passes_when_discs_are_where_projection_says():
     p_cam = trajectory()
     uv = project_points(p_cam, K, NO_DIST)  # (12, 2)
     res, metrics = ee_projection_check(
-        render(uv), to_base(p_cam, T), T, K, NO_DIST, LOW, HIGH, ProjectionParams(), camera="rgb_primary"
+        render(uv), to_base(p_cam, T), T, K, NO_DIST, MARKER, ProjectionParams(), camera="rgb_primary"
     )
     assert res.name == Check.EE_PROJECTION and res.severity == Severity.FLAG
     assert res.passed and res.value < 0.25  # disc rasterization only
@@ -167,7 +171,7 @@ def test_check_flags_a_camera_shifted_3cm_with_the_expected_error():
     # in the wrong frame every point is 3 cm further left: u moves by fx * 0.03 / z, v does not
     expected = 180.0 * 0.03 / p_cam[:, 2]  # (12,) 10.8 px near, 6.75 px far
     res, metrics = ee_projection_check(
-        frames, to_base(p_cam, T), T_bad, K, NO_DIST, LOW, HIGH, ProjectionParams(), camera="rgb_wrist", mount="wrist"
+        frames, to_base(p_cam, T), T_bad, K, NO_DIST, MARKER, ProjectionParams(), camera="rgb_wrist", mount="wrist"
     )
     assert not res.passed
     assert res.value == pytest.approx(float(np.median(expected)), abs=0.2)
@@ -185,7 +189,7 @@ def test_check_does_not_run_with_too_few_visible_frames():
     frames[4:] = 90  # the marker vanishes after frame 3 (occluded)
     p_cam[:2, 2] = -0.5  # and is behind the camera in frames 0-1
     res, metrics = ee_projection_check(
-        frames, to_base(p_cam, T), T, K, NO_DIST, LOW, HIGH, ProjectionParams(), camera="rgb_primary"
+        frames, to_base(p_cam, T), T, K, NO_DIST, MARKER, ProjectionParams(), camera="rgb_primary"
     )
     assert res.passed and res.value is None
     assert metrics["visible_frames"] == 2 and metrics["projected_in_image"] == 10 and metrics["detected"] == 4
@@ -223,10 +227,46 @@ def test_simulated_clean_episode_static_camera_within_2px(tmp_path):
             poses,
             cam.K,
             cam.dist,
-            gm.hsv_low,
-            gm.hsv_high,
+            gm,
             ProjectionParams(),
             camera="rgb_primary",
         )
         assert res.passed and res.value < 2.0, res.detail
         assert metrics["visible_frames"] >= 0.9 * metrics["frames"]
+
+
+# ---------------------------------------------------------------- ArUco marker
+
+
+def _tag_image(corners_uv: np.ndarray, tag_id: int = 7, size: int = 160) -> np.ndarray:
+    """A grey image with an ArUco tag (DICT_4X4_50) warped so its outer corners land on ``corners_uv``."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    tag = cv2.aruco.generateImageMarker(d, tag_id, 60)  # (60, 60) with no quiet zone
+    # outer corners of the 60 px tag in pixel-centre coordinates (OpenCV's convention for corners too)
+    src = np.array([[-0.5, -0.5], [59.5, -0.5], [59.5, 59.5], [-0.5, 59.5]], dtype=np.float32)
+    H = cv2.getPerspectiveTransform(src, corners_uv.astype(np.float32))
+    warped = cv2.warpPerspective(tag, H, (size, size), borderValue=255, flags=cv2.INTER_LINEAR)
+    return np.repeat(warped[:, :, None], 3, axis=2)  # (size, size, 3)
+
+
+def test_aruco_centre_is_the_diagonals_crossing_under_perspective():
+    corners = np.array([[40.0, 30.0], [120.0, 42.0], [112.0, 118.0], [36.0, 104.0]])  # a tilted, foreshortened tag
+    img = _tag_image(corners)
+    got = detect_aruco(img, "DICT_4X4_50", 7)
+    # the image of the square's centre: where the diagonals cross (solved by hand: corners 0-2 and 1-3)
+    p0, p1, p2, p3 = corners
+    a = np.linalg.solve(np.stack([p2 - p0, -(p3 - p1)], axis=1), p1 - p0)[0]
+    centre = p0 + a * (p2 - p0)
+    assert got is not None and np.linalg.norm(got - centre) < 0.5
+    assert np.linalg.norm(corners.mean(axis=0) - centre) > 1.0  # the corner mean would be off
+    assert detect_aruco(img, "DICT_4X4_50", 8) is None  # another id is not this tag
+
+
+def test_gripper_marker_dispatch_and_bad_dictionary():
+    img = _tag_image(np.array([[40.0, 40.0], [100.0, 40.0], [100.0, 100.0], [40.0, 100.0]]))
+    frames = np.stack([img, np.full_like(img, 255)])
+    seen = detect_gripper_markers(frames, MarkerCalib(type="aruco", dictionary="DICT_4X4_50", id=7), min_pixels=6)
+    np.testing.assert_allclose(seen[0], [70.0, 70.0], atol=0.5)
+    assert np.isnan(seen[1]).all()
+    with pytest.raises(ValueError, match="unknown ArUco dictionary 'DICT_5X5_9'; OpenCV knows .*DICT_4X4_50"):
+        detect_gripper_markers(frames, MarkerCalib(type="aruco", dictionary="DICT_5X5_9", id=7), min_pixels=6)
