@@ -69,6 +69,12 @@ def consistency_task(rec: Record, ctx: BuildContext) -> Record:
     return _guarded("consistency", episode_stages.consistency, rec, ctx)
 
 
+@task(name="language", **_TASK_OPTS)
+def language_task(rec: Record, ctx: BuildContext) -> Record:
+    """Narrations and captions of one episode onto its timeline."""
+    return _guarded("language", episode_stages.language, rec, ctx)
+
+
 @task(name="process", **_TASK_OPTS)
 def process_task(rec: Record, ctx: BuildContext) -> Record:
     """Assemble one processed episode."""
@@ -81,7 +87,7 @@ def assemble_task(records: list[Record], ctx: BuildContext, dataset: str, versio
     return dataset_stages.assemble_dataset(records, ctx, dataset=dataset, version=version, started=started)
 
 
-PIPELINE = (ingest_task, validate_task, align_task, kinematics_task, consistency_task, process_task)
+PIPELINE = (ingest_task, validate_task, align_task, kinematics_task, consistency_task, language_task, process_task)
 
 
 def _settle(future: PrefectFuture, rec: Record) -> Record:

@@ -1,4 +1,4 @@
-"""The ``databuild`` command: ``simulate`` and ``build``."""
+"""The ``databuild`` command: ``simulate``, ``build`` and ``templates``."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tasks.paths import DEFAULT_PIPELINE
+from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,6 +27,17 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--config", type=Path, default=DEFAULT_PIPELINE)
     b.add_argument("--dataset")
     b.add_argument("--version")
+    t = sub.add_parser("templates", help="Tier 1 instruction templates: draw one for an episode, or their shares")
+    tsub = t.add_subparsers(dest="action", required=True)
+    d = tsub.add_parser("draw", help="the template a collection station should show for an episode (seeded)")
+    d.add_argument("--task", required=True)
+    d.add_argument("--episode", required=True)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--slot", action="append", default=[], metavar="NAME=VALUE", help="fill a slot, e.g. object=red cup")
+    sh = tsub.add_parser("shares", help="each template's share across a raw dataset, skews marked")
+    sh.add_argument("--raw", required=True, type=Path)
+    for q in (d, sh):
+        q.add_argument("--catalogue", type=Path, default=CONF_ROOT / "language" / "tasks.yaml")
     return p
 
 
@@ -104,10 +115,70 @@ def _build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _templates(args: argparse.Namespace) -> int:
+    from tasks.config import ConfigError
+    from tasks.instructions import draw_template, load_catalogue
+
+    try:
+        catalogue = load_catalogue(args.catalogue)
+    except ConfigError as exc:
+        return _fail(str(exc))
+    if args.action == "draw":
+        if args.task not in catalogue.ids:
+            return _fail(f"task '{args.task}' is not in {args.catalogue}; known: {', '.join(catalogue.ids)}")
+        task = catalogue.task(args.task)
+        tid = draw_template(task, args.episode, args.seed)
+        slots = dict(s.split("=", 1) for s in args.slot if "=" in s)
+        text = task.templates[tid]
+        missing = [n for n in task.slots if n not in slots and f"{{{n}}}" in text]
+        print(f"{tid}\t{text.format(**{n: slots.get(n, '{' + n + '}') for n in task.slots})}")
+        if missing:
+            print(f"(fill {', '.join(missing)} with --slot NAME=VALUE)", file=sys.stderr)
+        return 0
+    return _template_shares(args.raw, catalogue)
+
+
+def _template_shares(raw: Path, catalogue: Any) -> int:
+    from flows.build import discover
+    from tasks.instructions import match_template, template_shares
+    from tasks.raw_format import RawEpisodeError, read_episode_header
+
+    if not raw.is_dir():
+        return _fail(f"raw root {raw} is not a directory")
+    pairs, skipped = [], []
+    for path in discover(raw):
+        try:
+            meta, text = read_episode_header(path)
+        except RawEpisodeError as exc:
+            skipped.append(f"{path.name}: {exc}")
+            continue
+        task_id, tid = meta.get("task_id"), meta.get("template_id")
+        if task_id not in catalogue.ids:
+            skipped.append(f"{path.name}: task '{task_id}' is not in the catalogue")
+            continue
+        task = catalogue.task(task_id)
+        if tid not in task.templates:
+            found = match_template(task, text)
+            tid = found.template_id if found else None
+        if tid is None:
+            skipped.append(f"{path.name}: instruction matches no template of '{task_id}'")
+            continue
+        pairs.append((task_id, tid))
+    for task_id, per in template_shares(pairs, catalogue).items():
+        n = sum(v["count"] for v in per.values())
+        print(f"{task_id} ({n} episodes)")
+        for tid, v in per.items():
+            mark = "  <- skewed" if v["skewed"] else ""
+            print(f"  {tid:24s} {v['count']:5d}  {v['share']:6.1%}  (expected {v['expected']:.1%}){mark}")
+    for s in skipped:
+        print(f"skipped {s}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     args = _parser().parse_args(argv)
-    return {"simulate": _simulate, "build": _build}[args.command](args)
+    return {"simulate": _simulate, "build": _build, "templates": _templates}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,14 @@ class BuildContext:
         """The project's conf/, which calibrations may name URDFs relative to (contract 1.2)."""
         return self.conf_dirs[-1]
 
+    def language_conf(self, name: str) -> Path:
+        """``language/<name>`` from the config's folder, else the project's conf/."""
+        rel = Path("language") / name
+        found = conf_file(self.conf_dirs, rel)
+        if found is None:
+            raise ConfigError(f"no {rel} under {', '.join(map(str, self.conf_dirs))}; restore it from the project")
+        return found
+
     def robot_conf(self, robot: str) -> tuple[dict[str, Any], str]:
         """``<robots_dir>/<robot>/robot.yaml`` (or ``<robots_dir>/<robot>.yaml``) and its sha256."""
         rel = (Path(self.cfg.robots_dir) / robot / "robot.yaml", Path(self.cfg.robots_dir) / f"{robot}.yaml")

@@ -13,6 +13,8 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 | kinematics | align key, URDF sha256, ee frame, robot.yaml sha256, ``kinematics`` + ``features`` config |
 | consistency| align, kinematics keys, calibration cameras + gripper marker + force-torque,           |
 |            | ``consistency`` config                                                                 |
+| language   | align, kinematics keys, narration + caption file sha256 (or none), the language conf   |
+|            | file sha256, ``recorded_at``                                                           |
 | process    | all the keys above, modality spec, calibration sha256 (provenance)                     |
 """
 
@@ -33,8 +35,11 @@ from flows.context import BuildContext
 from tasks import align as align_mod
 from tasks import consistency as consistency_mod
 from tasks import derive as derive_mod
+from tasks import instructions as instructions_mod
 from tasks import kinematics as kin_mod
+from tasks import language as language_mod
 from tasks import validate as validate_mod
+from tasks.annotations import captions_path, narrations_path, read_captions, read_narrations
 from tasks.calibration import CalibrationError, CalibrationFile, resolve_urdf
 from tasks.config import ConfigError
 from tasks.processed_io import depth_completion, read_aligned, read_groups, write_aligned, write_groups, write_processed
@@ -342,7 +347,83 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
     }
 
 
+# --- language ---------------------------------------------------------------------------------
+
+
+def _annotation_sha(path: Path, ctx: BuildContext) -> str | None:
+    return file_sha256(path, ctx.cache.root / "fingerprints") if path.is_file() else None
+
+
+def language(rec: Record, ctx: BuildContext) -> Record:
+    """Tier 2 narrations and Tier 3 captions onto the timeline; no annotation file is no language, not an error."""
+    if _rejected(rec):
+        return rec
+    t0 = time.perf_counter()
+    eid = rec["episode_id"]  # validated against ID_PATTERN at ingest: safe in a path
+    nar_path, cap_path = narrations_path(ctx.raw_root, eid), captions_path(ctx.raw_root, eid)
+    settings_path, catalogue_path = ctx.language_conf("vocabulary.yaml"), ctx.language_conf("tasks.yaml")
+    meta = rec["metadata"]
+    inputs = {
+        "align": _key_of(rec, Stage.ALIGN),
+        "kinematics": _key_of(rec, Stage.KINEMATICS),
+        "narrations": _annotation_sha(nar_path, ctx),
+        "captions": _annotation_sha(cap_path, ctx),
+        "settings": file_sha256(settings_path, ctx.cache.root / "fingerprints"),
+        "catalogue": file_sha256(catalogue_path, ctx.cache.root / "fingerprints"),
+        "instruction": rec["language_instruction"],
+        "metadata": {k: meta.get(k) for k in ("recorded_at", "task_id", "template_id", "slots")},
+    }
+    key = stage_key(Stage.LANGUAGE.value, language_mod.STAGE_VERSION, {}, inputs)
+
+    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+        with h5py.File(rec["paths"]["aligned"], "r") as f:
+            timestamps = f["timestamps_ns"][()]
+        features = read_groups(Path(rec["paths"]["kinematics"])).get("features", {})
+        arrays, summary = language_mod.language_per_step(
+            timestamps,
+            str(rec["metadata"]["recorded_at"]),
+            read_narrations(nar_path),
+            read_captions(cap_path),
+            language_mod.load_settings(settings_path),
+            grasp_close_ns=features.get("grasp_close_ns"),
+            grasp_open_ns=features.get("grasp_open_ns"),
+        )
+        with h5py.File(d / "language.h5", "w") as f:
+            write_groups(f, {"language": arrays})
+        check = instructions_mod.instruction_result(
+            instructions_mod.load_catalogue(catalogue_path), rec["language_instruction"], meta
+        )
+        return {"language": "language.h5"}, {**summary, "instruction": check}
+
+    record, cached = run_cached(ctx.cache, Stage.LANGUAGE.value, key, compute)
+    rec = _timed(rec, Stage.LANGUAGE, key, cached, t0)
+    info = record["info"]
+    path = ctx.cache.dir(Stage.LANGUAGE.value, key) / record["outputs"]["language"]
+    check = info["instruction"]["check"]
+    failed = not check["passed"]
+    status = Status.FLAGGED.value if failed and rec["status"] == Status.OK.value else rec["status"]
+    return {
+        **rec,
+        "status": status,
+        "checks": {**rec["checks"], Check.INSTRUCTION.value: check},
+        "reasons": [*rec["reasons"], *([f"{Check.INSTRUCTION.value}: {check['detail']}"] if failed else [])],
+        "paths": {**rec["paths"], "language": str(path)},
+        "language": info,
+        "warnings": [*rec.get("warnings", []), *info["warnings"], *info["instruction"]["warnings"]],
+    }
+
+
 # --- process ----------------------------------------------------------------------------------
+
+
+def _with_template(rec: Record) -> dict[str, Any]:
+    """The episode's metadata, with the ``template_id`` its instruction matched when the metadata lacks one."""
+    meta = dict(rec["metadata"])
+    found = rec.get("language", {}).get("instruction", {})
+    if not meta.get("template_id") and found.get("template_id"):
+        meta["template_id"] = found["template_id"]
+        meta["template_id_source"] = found["template_source"]
+    return meta
 
 
 def process(rec: Record, ctx: BuildContext) -> Record:
@@ -350,7 +431,7 @@ def process(rec: Record, ctx: BuildContext) -> Record:
     if _rejected(rec):
         return rec
     t0 = time.perf_counter()
-    stages = (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS, Stage.CONSISTENCY)
+    stages = (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS, Stage.CONSISTENCY, Stage.LANGUAGE)
     upstream = {s.value: _key_of(rec, s) for s in stages}
     # the calibration ref goes into the provenance, so a revision that changes nothing upstream still re-assembles
     inputs = {**upstream, "spec": ctx.spec_sha256, "calibration": rec["calibration"]["sha256"]}
@@ -366,7 +447,7 @@ def process(rec: Record, ctx: BuildContext) -> Record:
             d / f"{eid}.h5",
             Path(rec["paths"]["aligned"]),
             language_instruction=rec["language_instruction"],
-            metadata=rec["metadata"],
+            metadata=_with_template(rec),
             validation={
                 "status": rec["status"],
                 "checks": rec["checks"],
@@ -380,7 +461,7 @@ def process(rec: Record, ctx: BuildContext) -> Record:
                 "robot": rec["robot"],
                 "derived": rec["derived"],
             },
-            groups=read_groups(Path(rec["paths"]["kinematics"])),
+            groups={**read_groups(Path(rec["paths"]["kinematics"])), **read_groups(Path(rec["paths"]["language"]))},
             modality_names=ctx.spec.names,
             modality_mask=np.array([n in present for n in ctx.spec.names]),
             stream_extras=extras,

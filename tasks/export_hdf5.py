@@ -14,7 +14,7 @@ from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.vocab import EXPORT_FORMAT, ModalityKind
 
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 
 
 def dataset_shapes(processed: list[Path], spec: ModalitySpec) -> dict[str, tuple[int, ...]]:
@@ -43,6 +43,28 @@ def dataset_shapes(processed: list[Path], spec: ModalitySpec) -> dict[str, tuple
 
 def _dtype(kind: ModalityKind, declared: str) -> np.dtype:
     return np.dtype(np.float32 if kind == ModalityKind.DEPTH else declared)
+
+
+#: The per-step language arrays an export always carries, and what a step without any holds.
+LANGUAGE_EMPTY: dict[str, tuple[Any, Any]] = {
+    "narration": ("", h5py.string_dtype()),
+    "narration_sources": ("", h5py.string_dtype()),
+    "narration_mask": (False, bool),
+    "caption": ("", h5py.string_dtype()),
+    "caption_model": ("", h5py.string_dtype()),
+    "caption_mask": (False, bool),
+    "relevance": (np.nan, np.float32),
+}
+
+
+def _copy_language(src: h5py.File, dst: h5py.Group, T: int) -> None:
+    """``/language/*`` from the processed episode; empty strings with a False mask where it has none."""
+    have = src["language"] if "language" in src else {}
+    for name in have:
+        src.copy(have[name], dst, name=name)
+    for name, (fill, dtype) in LANGUAGE_EMPTY.items():
+        if name not in dst:
+            dst.create_dataset(name, data=np.full(T, fill, dtype=object if fill == "" else dtype), dtype=dtype)
 
 
 def write_export_episode(
@@ -88,5 +110,6 @@ def write_export_episode(
         f.create_dataset("action_joint", data=kin["action_joint"][()], **comp)
         f.create_dataset("modality_mask", data=np.array(mask, dtype=bool))
         f["modality_mask"].attrs["names"] = np.array(names, dtype=h5py.string_dtype())
+        _copy_language(src, f.create_group("language"), T)
         meta = {**get_json(src, "metadata"), **extra_metadata}
         f.create_dataset("metadata", data=json.dumps(meta, sort_keys=True), dtype=h5py.string_dtype())

@@ -13,13 +13,13 @@ Narrations outside the standard vocabulary are reported, never dropped.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from tasks.annotations import Narration
+from tasks.instructions import template_regex
 from tasks.relevance import lexical_similarity
 
 #: Gaps and overlaps shorter than this between consecutive segments are annotation jitter, not problems.
@@ -63,19 +63,10 @@ class NarrationResult:
         }
 
 
-def vocabulary_patterns(templates: Sequence[str]) -> list[re.Pattern[str]]:
-    """Regexes for the standard narration vocabulary: ``{slot}`` matches one or more words."""
-    out = []
-    for t in templates:
-        parts = re.split(r"\{\s*\w+\s*\}", t.strip().lower())
-        body = r"[\w'-]+(?:\s+[\w'-]+)*?".join(re.escape(p) for p in parts)
-        out.append(re.compile(rf"^\s*{body}\s*\.?\s*$", re.IGNORECASE))
-    return out
-
-
-def in_vocabulary(text: str, patterns: Sequence[re.Pattern[str]]) -> bool:
-    """Whether a narration is one of the vocabulary's sentences with its slots filled."""
-    return any(p.match(text) for p in patterns)
+def in_vocabulary(text: str, vocabulary: Sequence[str]) -> bool:
+    """Whether a narration is one of the vocabulary's sentences with its slots filled (case-insensitive)."""
+    t = text.strip().removesuffix(".").strip()
+    return any(template_regex(v).fullmatch(t) for v in vocabulary)
 
 
 def check_annotator(segments: Sequence[Narration], duration_s: float, source: str) -> tuple[list[Narration], list[str]]:
@@ -182,7 +173,6 @@ def merge_narrations(
         source: The file, for messages.
         similarity: Text similarity in [0, 1] used to pair segments.
     """
-    patterns = vocabulary_patterns(vocabulary)
     by: dict[str, list[Narration]] = {}
     for s in narrations:
         by.setdefault(s.annotator_id, []).append(s)
@@ -192,13 +182,13 @@ def merge_narrations(
         clean[who], issues = check_annotator(by[who], duration_s, source)
         problems.extend(issues)
     clean = {w: s for w, s in clean.items() if s}
-    oov = sorted({s.text for segs in clean.values() for s in segs if not in_vocabulary(s.text, patterns)})
+    oov = sorted({s.text for segs in clean.values() for s in segs if not in_vocabulary(s.text, vocabulary)})
     if not clean:
         return NarrationResult((), tuple(sorted(by)), None, None, None, 0.0, tuple(oov), tuple(problems))
 
     def rank(who: str) -> tuple[int, int, str]:
         segs = clean[who]
-        return (-sum(in_vocabulary(s.text, patterns) for s in segs), -len(segs), who)
+        return (-sum(in_vocabulary(s.text, vocabulary) for s in segs), -len(segs), who)
 
     reference = min(clean, key=rank)
     ref = clean[reference]

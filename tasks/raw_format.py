@@ -136,6 +136,27 @@ def check_episode_id(path: Path, meta: dict[str, Any]) -> str:
     return eid
 
 
+def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
+    """Only the metadata and the language instruction of a raw episode (no stream is decoded).
+
+    Raises:
+        RawEpisodeError: the file is not a readable episode, or its metadata is unusable.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            meta = _read_metadata(path, f)
+            check_episode_id(path, meta)
+            return meta, str(_py(f.attrs.get("language_instruction", "")))
+    except RawEpisodeError:
+        raise
+    except (OSError, KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+        raise RawEpisodeError(
+            path,
+            Check.READABLE,
+            [f"not a readable HDF5 episode ({type(exc).__name__}: {exc}); re-copy it from the rig"],
+        ) from exc
+
+
 def read_raw_episode(path: Path) -> RawEpisode:
     """Read a raw episode file; raise RawEpisodeError for anything that makes it unusable."""
     try:

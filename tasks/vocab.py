@@ -95,6 +95,8 @@ class Check(str, Enum):
     DEPTH_FK = "depth_fk"
     CAMERA_ACTION_LAG = "camera_action_lag"
     JOINT_OFFSET = "joint_offset"
+    # language
+    INSTRUCTION = "instruction"
 
 
 #: The cross-modal consistency checks (they flag for review, never reject).
@@ -119,6 +121,7 @@ class Stage(str, Enum):
     ALIGN = "align"
     KINEMATICS = "kinematics"
     CONSISTENCY = "consistency"
+    LANGUAGE = "language"
     PROCESS = "process"
     SPLITS = "splits"
     EXPORT_HDF5 = "export_hdf5"

@@ -69,3 +69,42 @@ def test_required_args(argv):
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
+
+
+def test_templates_draw_is_seeded_and_fills_slots(capsys):
+    from flows.cli import main
+    from tasks.instructions import draw_template, load_catalogue
+    from tasks.paths import CONF_ROOT
+
+    task = load_catalogue(CONF_ROOT / "language" / "tasks.yaml").task("pick_place_block")
+    argv = ["templates", "draw", "--task", "pick_place_block", "--episode", "e-17", "--seed", "3"]
+    assert main([*argv, "--slot", "object=red cup", "--slot", "target=coaster"]) == 0
+    tid = draw_template(task, "e-17", 3)
+    assert capsys.readouterr().out == f"{tid}\t{task.templates[tid].format(object='red cup', target='coaster')}\n"
+    assert main(argv) == 0  # the same draw again, slots left as placeholders
+    out = capsys.readouterr()
+    assert out.out.startswith(f"{tid}\t") and "{object}" in out.out and "fill object, target" in out.err
+    assert main(["templates", "draw", "--task", "nope", "--episode", "e"]) == 2
+    assert "task 'nope' is not in" in capsys.readouterr().err
+
+
+def test_templates_shares_counts_every_episode(tmp_path: Path, capsys):
+    import json
+    from collections import Counter
+
+    import h5py
+
+    from flows.cli import main
+    from tasks.simulate import simulate
+
+    simulate(tmp_path, episodes=6, seed=4, image_size=16)
+    counts = Counter()
+    for p in (tmp_path / "raw").glob("*/*.h5"):
+        with h5py.File(p, "r") as f:
+            counts[json.loads(f["metadata"][()])["template_id"]] += 1
+    assert main(["templates", "shares", "--raw", str(tmp_path / "raw")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "pick_place_block (6 episodes)"
+    for tid in ("pick_place/0", "pick_place/1", "pick_place/2", "pick_place/3"):
+        row = next(r for r in out if r.strip().startswith(tid))
+        assert int(row.split()[1]) == counts[tid]

@@ -20,7 +20,7 @@ from tasks.simulate import SOFT_FAULTS
 from tasks.vocab import CONSISTENCY_CHECKS
 
 pytestmark = pytest.mark.flow
-PER_EPISODE = ("ingest", "validate", "align", "kinematics", "consistency", "process")
+PER_EPISODE = ("ingest", "validate", "align", "kinematics", "consistency", "language", "process")
 
 
 def _tree_sha(root: Path) -> dict[str, str]:
@@ -456,3 +456,128 @@ def test_consistency_threshold_edit_skips_alignment_and_kinematics(sim: Path, fi
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     depth_bias = next(s for s, v in labels.items() if v["faults"] == ["depth_bias"])
     assert _by_id(rep)[depth_bias]["checks"]["depth_fk.depth_primary"]["passed"] is True
+
+
+# --- language -------------------------------------------------------------------------------------
+
+
+def _exported(first: dict, rep: dict, eid: str) -> Path:
+    e = _by_id(rep)[eid]
+    return first_export(first, rep) / "hdf5" / e["split"] / f"{eid}.h5"
+
+
+def first_export(first: dict, rep: dict) -> Path:
+    return first["out"] / "export" / rep["dataset"] / rep["version"]
+
+
+def _strings(ds) -> list[str]:
+    return [s.decode() if isinstance(s, bytes) else s for s in ds[()]]
+
+
+def test_language_reaches_processed_and_export_with_sources(sim: Path, first: dict):
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    rep = first["report"]
+    eid = next(s for s, v in labels.items() if not v["faults"] and _by_id(rep)[s]["status"] == "ok")
+    truth = labels[eid]
+    with h5py.File(first["out"] / "processed" / f"{eid}.h5", "r") as f:
+        t_ns = f["timestamps_ns"][()]
+        lang = {k: f["language"][k][()] for k in f["language"]}
+    with h5py.File(_exported(first, rep, eid), "r") as f:
+        exported = {k: f["language"][k][()] for k in f["language"]}
+        assert (
+            f.attrs["language_instruction"]
+            == read_raw_episode(next((sim / "raw").rglob(f"{eid}.h5"))).language_instruction
+        )
+    assert set(exported) >= {
+        "narration",
+        "caption",
+        "narration_sources",
+        "caption_model",
+        "relevance",
+        "narration_mask",
+    }
+    for k in ("narration", "caption", "narration_sources", "caption_model"):
+        assert exported[k].tolist() == lang[k].tolist() and len(exported[k]) == len(t_ns)
+    # mid-way through the true lift phase every annotator narrates the lift (boundary noise is < 0.3 s)
+    from tasks.language import recorded_at_ns
+
+    t0 = recorded_at_ns(truth["recorded_at"])
+    a, b = truth["phases_s"]["lift"]
+    step = int(np.argmin(np.abs((t_ns - t0) / 1e9 - (a + b) / 2)))
+    obj = truth["slots"]["object"]
+    assert lang["narration"][step].decode() == f"lift {obj} to height"
+    assert lang["narration_mask"][step] and lang["narration_sources"][step].decode().startswith("ann-")
+    assert lang["caption_mask"][step] and lang["caption_model"][step].decode() == "sim-captioner-v0"
+    assert 0.0 <= lang["relevance"][step] <= 1.0
+    summary = _by_id(rep)[eid]["language"]
+    assert summary["narrations"]["segments"] == 6 and summary["captions"]["models"] == ["sim-captioner-v0"]
+    assert summary["motion"]["median_offset_s"] is not None and abs(summary["motion"]["median_offset_s"]) < 0.5
+
+
+def test_annotation_edit_reruns_only_language_and_what_follows(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    eid = next(s for s, v in labels.items() if not v["faults"] and _by_id(first["report"])[s]["status"] == "ok")
+    narr = raw / "annotations" / "narrations" / f"{eid}.jsonl"
+    narr.chmod(0o644)
+    rows = [json.loads(x) for x in narr.read_text().splitlines()]
+    rows = [{**r, "text": "yeet the block"} if i == 0 else r for i, r in enumerate(rows)]
+    narr.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    for stage in ("ingest", "validate", "align", "kinematics", "consistency"):
+        assert _counts(rep, stage)[0] == 0, stage
+    assert _counts(rep, "language")[0] == 1 and _counts(rep, "process")[0] == 1
+    got = _by_id(rep)[eid]
+    assert "yeet the block" in got["language"]["narrations"]["out_of_vocabulary"]
+    with h5py.File(out / "processed" / f"{eid}.h5", "r") as f:
+        assert "yeet the block" in _strings(f["language"]["narration"])
+
+
+def test_episode_without_annotations_exports_empty_language_with_a_false_mask(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    eid = next(s for s, v in labels.items() if not v["faults"] and _by_id(first["report"])[s]["status"] == "ok")
+    for kind in ("narrations", "captions"):
+        (raw / "annotations" / kind / f"{eid}.jsonl").unlink()
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    got = _by_id(rep)[eid]
+    assert got["status"] == "ok" and got["language"]["narrations"]["file"] is None
+    export = out / "export" / rep["dataset"] / rep["version"] / "hdf5" / got["split"] / f"{eid}.h5"
+    with h5py.File(export, "r") as f:
+        T = f["timestamps_ns"].shape[0]
+        assert _strings(f["language"]["narration"]) == [""] * T and _strings(f["language"]["caption"]) == [""] * T
+        assert not f["language"]["narration_mask"][()].any() and not f["language"]["caption_mask"][()].any()
+        assert np.isnan(f["language"]["relevance"][()]).all()
+
+
+def test_instruction_checked_against_the_task_catalogue(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    clean = [s for s, v in labels.items() if not v["faults"] and _by_id(first["report"])[s]["status"] == "ok"]
+    unfilled, untagged = clean[0], clean[1]
+    original_template = read_raw_episode(next(raw.rglob(f"{untagged}.h5"))).metadata["template_id"]
+    for eid in (unfilled, untagged):
+        src = next(raw.rglob(f"{eid}.h5"))
+        src.chmod(0o644)
+        ep = read_raw_episode(src)
+        if eid == unfilled:
+            ep = replace(ep, language_instruction="pick up the {object} and place it on the blue coaster")
+        else:
+            ep = replace(ep, metadata={k: v for k, v in ep.metadata.items() if k != "template_id"})
+        src.unlink()
+        write_raw_episode(src, ep)
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    bad = _by_id(rep)[unfilled]
+    assert bad["status"] == "flagged" and not bad["checks"]["instruction"]["passed"]
+    assert any(r.startswith("instruction: unfilled placeholder(s) ['{object}']") for r in bad["reasons"])
+    good = _by_id(rep)[untagged]
+    assert good["status"] == "ok" and good["checks"]["instruction"]["passed"]
+    with h5py.File(out / "processed" / f"{untagged}.h5", "r") as f:
+        meta = json.loads(f["metadata"][()])
+    assert meta["template_id"] == original_template and meta["template_id_source"] == "matched"
