@@ -16,9 +16,11 @@ from typing import Any
 from flows.cache import publish_link, run_cached, stage_key
 from flows.context import BuildContext
 from tasks import export_hdf5 as export_mod
+from tasks import language as language_mod
 from tasks import splits as splits_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
+from tasks.instructions import load_catalogue, modality_matrix_markdown
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
 from tasks.reviews import apply_reviews, exportable, parse_reviews
 from tasks.vocab import CONSISTENCY_CHECKS, Check, Stage, Status
@@ -91,6 +93,15 @@ def _export_episodes(
         counts["cached" if cached else "computed"] += 1
         publish_link(ctx.cache.dir(Stage.EXPORT_HDF5.value, key) / f"{eid}.h5", staging / "hdf5" / split / f"{eid}.h5")
     return {**counts, "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def tasks_markdown(catalogue: Any) -> str:
+    """``tasks.md`` of the export: the task catalogue's templates and its task-modality matrix."""
+    lines = ["# Tasks", "", "Instruction templates per task (`conf/language/tasks.yaml`).", ""]
+    for t in catalogue.tasks:
+        lines.append(f"- `{t.id}` ({t.family}): " + "; ".join(f"`{k}` {v}" for k, v in t.templates.items()))
+    lines += ["", "## Task-modality matrix", "", modality_matrix_markdown(catalogue), ""]
+    return "\n".join(lines)
 
 
 def consistency_metadata(rec: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -205,6 +216,9 @@ def assemble_dataset(
         previews = _copy_previews(records, staging)
         write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
+        catalogue = load_catalogue(ctx.language_conf("tasks.yaml"))
+        write_bytes_atomic(staging / "tasks.md", tasks_markdown(catalogue).encode())
+        language, language_notes = language_mod.dataset_summary(records, catalogue)
         write_json_atomic(staging / "conventions.json", conventions(ctx.cfg))
         _copy_assets(records, ctx, staging)
         stages = stage_totals(
@@ -219,10 +233,12 @@ def assemble_dataset(
             PLACEHOLDER_NOTE,
             *reviews.problems,
             *flag_rate_warnings(records, ctx.cfg.consistency.expected_flag_rate),
+            *language_notes,
         ]
         report = build_report(
             dataset, version, records, splits, stages, notes, wall_seconds=time.perf_counter() - started
         )
+        report["language"] = language
         report["stages"][Stage.REPORT.value] = {
             "computed": 1,
             "cached": 0,

@@ -132,3 +132,51 @@ def language_per_step(
         "warnings": warnings,
     }
     return arrays, summary
+
+
+def dataset_summary(records: list[dict[str, Any]], catalogue: Any) -> tuple[dict[str, Any], list[str]]:
+    """The dataset's language at a glance, and notes for the report (skewed templates).
+
+    Args:
+        records: Every episode's build record (rejected ones are left out).
+        catalogue: The task catalogue (``tasks.instructions.TaskCatalogue``).
+
+    Returns:
+        ``({"episodes", "with_instruction", "with_narrations", "with_captions", "multi_annotator",
+        "low_agreement", "out_of_vocabulary", "template_shares"}, notes)``.
+    """
+    from tasks.instructions import template_shares
+
+    kept = [r for r in records if r.get("status") != "rejected" and "language" in r]
+    pairs = []
+    for r in kept:
+        found = r["language"]["instruction"]
+        if found.get("task_id") in catalogue.ids and found.get("template_id"):
+            pairs.append((found["task_id"], found["template_id"]))
+    shares = template_shares(pairs, catalogue)
+    notes = [
+        f"language: template {tid} of task {task} is used in {v['share']:.0%} of its "
+        f"{sum(x['count'] for x in per.values())} episodes (expected {v['expected']:.0%}): the instructions are skewed"
+        for task, per in shares.items()
+        for tid, v in per.items()
+        if v["skewed"]
+    ]
+    oov: dict[str, int] = {}
+    for r in kept:
+        for text in r["language"]["narrations"]["out_of_vocabulary"]:
+            oov[text] = oov.get(text, 0) + 1
+    summary = {
+        "episodes": len(kept),
+        "with_instruction": sum(bool(r.get("language_instruction", "").strip()) for r in kept),
+        "with_narrations": sum(r["language"]["narrations"]["segments"] > 0 for r in kept),
+        "with_captions": sum(r["language"]["captions"]["steps_covered"] > 0 for r in kept),
+        "multi_annotator": sum(len(r["language"]["narrations"]["annotators"]) > 1 for r in kept),
+        "low_agreement": sorted(
+            r["episode_id"]
+            for r in kept
+            if any(w.startswith("narrations: annotators'") for w in r["language"]["warnings"])
+        ),
+        "out_of_vocabulary": dict(sorted(oov.items(), key=lambda kv: (-kv[1], kv[0]))),
+        "template_shares": shares,
+    }
+    return summary, notes

@@ -581,3 +581,21 @@ def test_instruction_checked_against_the_task_catalogue(sim: Path, first: dict, 
     with h5py.File(out / "processed" / f"{untagged}.h5", "r") as f:
         meta = json.loads(f["metadata"][()])
     assert meta["template_id"] == original_template and meta["template_id_source"] == "matched"
+
+
+def test_report_language_summary_and_task_matrix(sim: Path, first: dict):
+    from collections import Counter
+
+    rep = first["report"]
+    kept = [e for e in rep["episodes"] if e["status"] != "rejected"]
+    lang = rep["language"]
+    assert lang["episodes"] == len(kept) and lang["with_narrations"] == len(kept) == lang["with_captions"]
+    counts = Counter()
+    for e in kept:  # independently: the template ids the raw metadata carries
+        with h5py.File(sim / "raw" / e["file"], "r") as f:
+            counts[json.loads(f["metadata"][()])["template_id"]] += 1
+    shares = lang["template_shares"]["pick_place_block"]
+    assert {t: v["count"] for t, v in shares.items() if v["count"]} == dict(counts)
+    assert sum(v["share"] for v in shares.values()) == pytest.approx(1.0)
+    tasks_md = (first_export(first, rep) / "tasks.md").read_text()
+    assert "## Task-modality matrix" in tasks_md and "| pick_place_block |" in tasks_md
