@@ -390,10 +390,15 @@ def language(rec: Record, ctx: BuildContext) -> Record:
         )
         with h5py.File(d / "language.h5", "w") as f:
             write_groups(f, {"language": arrays})
-        check = instructions_mod.instruction_result(
-            instructions_mod.load_catalogue(catalogue_path), rec["language_instruction"], meta
-        )
-        return {"language": "language.h5"}, {**summary, "instruction": check}
+        catalogue = instructions_mod.load_catalogue(catalogue_path)
+        check = instructions_mod.instruction_result(catalogue, rec["language_instruction"], meta)
+        summary = {**summary, "instruction": check, "task_modalities": None}
+        if meta.get("task_id") in catalogue.ids:
+            with h5py.File(rec["paths"]["aligned"], "r") as f:
+                present = list(f["streams"])
+            task = catalogue.task(meta["task_id"])
+            summary["task_modalities"] = instructions_mod.task_modalities_check(task, present).to_json()
+        return {"language": "language.h5"}, summary
 
     record, cached = run_cached(ctx.cache, Stage.LANGUAGE.value, key, compute)
     rec = _timed(rec, Stage.LANGUAGE, key, cached, t0)
@@ -402,7 +407,7 @@ def language(rec: Record, ctx: BuildContext) -> Record:
     check = info["instruction"]["check"]
     failed = not check["passed"]
     status = Status.FLAGGED.value if failed and rec["status"] == Status.OK.value else rec["status"]
-    return {
+    rec = {
         **rec,
         "status": status,
         "checks": {**rec["checks"], Check.INSTRUCTION.value: check},
@@ -411,6 +416,12 @@ def language(rec: Record, ctx: BuildContext) -> Record:
         "language": info,
         "warnings": [*rec.get("warnings", []), *info["warnings"], *info["instruction"]["warnings"]],
     }
+    modalities = info.get("task_modalities")
+    if modalities is not None:
+        if not modalities["passed"]:
+            return reject(rec, Check.TASK_MODALITIES, modalities["detail"], modalities["value"])
+        rec["checks"] = {**rec["checks"], Check.TASK_MODALITIES.value: modalities}
+    return rec
 
 
 # --- process ----------------------------------------------------------------------------------

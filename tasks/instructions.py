@@ -561,3 +561,25 @@ def instruction_result(catalogue: TaskCatalogue, text: str, metadata: dict[str, 
         "check": check.to_json(),
         "warnings": [f"instruction: {w.removeprefix(WARNING_PREFIX)}" for w in res.warnings],
     }
+
+
+def task_modalities_check(task: TaskSpec, present: Iterable[str]) -> CheckResult:
+    """Whether the episode records every modality its task requires (REJECT: the task cannot be learned without).
+
+    Args:
+        task: The episode's task.
+        present: The modality (stream) names the episode has.
+
+    Returns:
+        The result: value = number of required modalities missing, threshold 0.
+    """
+    have = set(present)
+    missing = [m for m in task.modalities.required if m not in have]
+    if not missing:
+        detail = f"task '{task.id}' requires {', '.join(task.modalities.required)}: all recorded"
+        return CheckResult(Check.TASK_MODALITIES, True, 0.0, 0.0, Severity.REJECT, detail)
+    detail = (
+        f"task '{task.id}' requires {', '.join(missing)}, which the episode did not record; record "
+        f"{'it' if len(missing) == 1 else 'them'}, or correct the metadata's task_id"
+    )
+    return CheckResult(Check.TASK_MODALITIES, False, float(len(missing)), 0.0, Severity.REJECT, detail)

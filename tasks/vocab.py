@@ -97,6 +97,7 @@ class Check(str, Enum):
     JOINT_OFFSET = "joint_offset"
     # language
     INSTRUCTION = "instruction"
+    TASK_MODALITIES = "task_modalities"
 
 
 #: The cross-modal consistency checks (they flag for review, never reject).

@@ -599,3 +599,29 @@ def test_report_language_summary_and_task_matrix(sim: Path, first: dict):
     assert sum(v["share"] for v in shares.values()) == pytest.approx(1.0)
     tasks_md = (first_export(first, rep) / "tasks.md").read_text()
     assert "## Task-modality matrix" in tasks_md and "| pick_place_block |" in tasks_md
+
+
+def test_task_missing_a_required_modality_is_rejected(sim: Path, first: dict, tmp_path: Path):
+    out = _fork(first, tmp_path)
+    raw = tmp_path / "raw"
+    shutil.copytree(sim / "raw", raw)
+    labels = json.loads((sim / "labels.json").read_text())["episodes"]
+    eid = next(
+        s
+        for s, v in labels.items()
+        if not v["faults"] and not v["has_wrist"] and _by_id(first["report"])[s]["status"] == "ok"
+    )
+    src = next(raw.rglob(f"{eid}.h5"))
+    src.chmod(0o644)
+    ep = read_raw_episode(src)
+    src.unlink()
+    write_raw_episode(src, replace(ep, metadata={**ep.metadata, "task_id": "scoop_into_container"}))  # needs a wrist
+    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    got = _by_id(rep)[eid]
+    assert got["status"] == "rejected" and got["split"] is None
+    assert got["reasons"][-1] == (
+        "task_modalities: task 'scoop_into_container' requires rgb_wrist, which the episode did not record; "
+        "record it, or correct the metadata's task_id"
+    )
+    ok = next(e for e in rep["episodes"] if e["status"] == "ok")
+    assert ok["checks"]["task_modalities"]["passed"]

@@ -525,3 +525,18 @@ def test_modality_matrix_markdown(catalogue: TaskCatalogue):
     assert len(lines) == 2 + len(catalogue.tasks) + 2
     assert lines[-1] == "Legend: R = required, o = optional, blank = not recorded for this task."
     assert md.endswith("\n")
+
+
+def test_task_modalities_check_names_what_is_missing():
+    from tasks.instructions import task_modalities_check
+    from tasks.vocab import Check, Severity
+
+    task = load_catalogue(CONF_ROOT / "language" / "tasks.yaml").task("scoop_into_container")
+    ok = task_modalities_check(task, ["rgb_primary", "rgb_wrist", "joint_positions", "gripper_width", "force_torque"])
+    assert ok.passed and ok.value == 0.0 and ok.severity is Severity.REJECT
+    bad = task_modalities_check(task, ["rgb_primary", "joint_positions", "gripper_width"])
+    assert bad.name is Check.TASK_MODALITIES and not bad.passed and bad.value == 1.0
+    assert bad.detail == (
+        "task 'scoop_into_container' requires rgb_wrist, which the episode did not record; record it, "
+        "or correct the metadata's task_id"
+    )
