@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -136,17 +138,11 @@ def check_episode_id(path: Path, meta: dict[str, Any]) -> str:
     return eid
 
 
-def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
-    """Only the metadata and the language instruction of a raw episode (no stream is decoded).
-
-    Raises:
-        RawEpisodeError: the file is not a readable episode, or its metadata is unusable.
-    """
+@contextmanager
+def _readable(path: Path) -> Iterator[None]:
+    """Turn any low-level failure of reading ``path`` into a RawEpisodeError under ``readable``."""
     try:
-        with h5py.File(path, "r") as f:
-            meta = _read_metadata(path, f)
-            check_episode_id(path, meta)
-            return meta, str(_py(f.attrs.get("language_instruction", "")))
+        yield
     except RawEpisodeError:
         raise
     except (OSError, KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
@@ -157,9 +153,21 @@ def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
         ) from exc
 
 
+def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
+    """Only the metadata and the language instruction of a raw episode (no stream is decoded).
+
+    Raises:
+        RawEpisodeError: the file is not a readable episode, or its metadata is unusable.
+    """
+    with _readable(path), h5py.File(path, "r") as f:
+        meta = _read_metadata(path, f)
+        check_episode_id(path, meta)
+        return meta, str(_py(f.attrs.get("language_instruction", "")))
+
+
 def read_raw_episode(path: Path) -> RawEpisode:
     """Read a raw episode file; raise RawEpisodeError for anything that makes it unusable."""
-    try:
+    with _readable(path):
         with h5py.File(path, "r") as f:
             fmt = _py(f.attrs.get("format"))
             if fmt != RAW_FORMAT:
@@ -174,14 +182,6 @@ def read_raw_episode(path: Path) -> RawEpisode:
                     if isinstance(group, h5py.Group):
                         found[name] = _read_stream(path, group, kind, name)
             instruction = _py(f.attrs.get("language_instruction", ""))
-    except RawEpisodeError:
-        raise
-    except (OSError, KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
-        raise RawEpisodeError(
-            path,
-            Check.READABLE,
-            [f"not a readable HDF5 episode ({type(exc).__name__}: {exc}); re-copy it from the rig"],
-        ) from exc
     return RawEpisode(
         episode_id=eid,
         source=str(path),
