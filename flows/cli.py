@@ -117,7 +117,8 @@ def _build(args: argparse.Namespace) -> int:
 
 def _templates(args: argparse.Namespace) -> int:
     from tasks.config import ConfigError
-    from tasks.instructions import draw_template, load_catalogue
+    from tasks.instructions import draw_template
+    from tasks.task_catalogue import load_catalogue
 
     try:
         catalogue = load_catalogue(args.catalogue)

@@ -20,9 +20,9 @@ from tasks import language as language_mod
 from tasks import splits as splits_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
-from tasks.instructions import load_catalogue, modality_matrix_markdown
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
 from tasks.reviews import apply_reviews, exportable, parse_reviews
+from tasks.task_catalogue import load_catalogue, modality_matrix_markdown
 from tasks.vocab import CONSISTENCY_CHECKS, Check, Stage, Status
 
 #: Metrics shipped beside each consistency check's value in the export's episode metadata.
@@ -52,7 +52,7 @@ def _export_episodes(
     t0 = time.perf_counter()
     ok = [r for r in records if r["episode_id"] in splits]
     shapes = export_mod.dataset_shapes([Path(r["paths"]["processed"]) for r in ok], ctx.spec)
-    counts = {"computed": 0, "cached": 0}
+    counts: dict[str, Any] = {"computed": 0, "cached": 0, "keys": []}
     for r in ok:
         eid, split = r["episode_id"], splits[r["episode_id"]]
         extra = {
@@ -91,8 +91,37 @@ def _export_episodes(
 
         _, cached = run_cached(ctx.cache, Stage.EXPORT_HDF5.value, key, compute)
         counts["cached" if cached else "computed"] += 1
+        counts["keys"].append(f"{split}/{eid}/{key}")
         publish_link(ctx.cache.dir(Stage.EXPORT_HDF5.value, key) / f"{eid}.h5", staging / "hdf5" / split / f"{eid}.h5")
     return {**counts, "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def _export_rlds(staging: Path, ctx: BuildContext, dataset: str, version: str, hdf5_keys: list[str]) -> dict[str, Any]:
+    """RLDS (TFDS) from the staged HDF5 export, cached on the exported episodes' keys.
+
+    Lands at ``rlds/<dataset>/<version>/`` in the export (the ``data_dir/<name>/<version>`` shape
+    ``tfds.builder(name, data_dir=...)`` and Octo's loaders expect). With no exported episode there
+    is nothing to write.
+    """
+    t0 = time.perf_counter()
+    if not hdf5_keys:
+        return {"computed": 0, "cached": 0, "seconds": 0.0}
+    from tasks import rlds  # tensorflow loads only when there is something to write
+
+    inputs = {"episodes": sorted(hdf5_keys), "dataset": dataset, "version": version}
+    key = stage_key(Stage.EXPORT_RLDS.value, rlds.STAGE_VERSION, {}, inputs)
+
+    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+        spec = rlds.spec_from_export(staging, name=dataset, version=version)
+        out = rlds.write_rlds(staging, d, spec)
+        files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
+        return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
+
+    record, cached = run_cached(ctx.cache, Stage.EXPORT_RLDS.value, key, compute)
+    src = ctx.cache.dir(Stage.EXPORT_RLDS.value, key)
+    for rel in record["info"]["files"]:
+        publish_link(src / rel, staging / "rlds" / rel)
+    return {"computed": 0 if cached else 1, "cached": 1 if cached else 0, "seconds": round(time.perf_counter() - t0, 4)}
 
 
 def tasks_markdown(catalogue: Any) -> str:
@@ -206,6 +235,7 @@ def assemble_dataset(
     staging.mkdir()
     try:
         exp = _export_episodes(records, splits, ctx, staging)
+        rlds_counts = _export_rlds(staging, ctx, dataset, version, exp.pop("keys"))
         counts: dict[str, int] = {}
         for s in splits.values():
             counts[s] = counts.get(s, 0) + 1
@@ -226,6 +256,7 @@ def assemble_dataset(
             {
                 Stage.SPLITS.value: {"computed": 1, "cached": 0, "seconds": t_splits},
                 Stage.EXPORT_HDF5.value: exp,
+                Stage.EXPORT_RLDS.value: rlds_counts,
             },
         )
         t_rep = time.perf_counter()

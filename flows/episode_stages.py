@@ -44,6 +44,7 @@ from tasks.calibration import CalibrationError, CalibrationFile, resolve_urdf
 from tasks.config import ConfigError
 from tasks.processed_io import depth_completion, read_aligned, read_groups, write_aligned, write_groups, write_processed
 from tasks.raw_format import RawEpisodeError, read_raw_episode, write_raw_episode
+from tasks.task_catalogue import load_catalogue, task_modalities_check
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
 
 Record = dict[str, Any]
@@ -390,14 +391,14 @@ def language(rec: Record, ctx: BuildContext) -> Record:
         )
         with h5py.File(d / "language.h5", "w") as f:
             write_groups(f, {"language": arrays})
-        catalogue = instructions_mod.load_catalogue(catalogue_path)
+        catalogue = load_catalogue(catalogue_path)
         check = instructions_mod.instruction_result(catalogue, rec["language_instruction"], meta)
         summary = {**summary, "instruction": check, "task_modalities": None}
         if meta.get("task_id") in catalogue.ids:
             with h5py.File(rec["paths"]["aligned"], "r") as f:
                 present = list(f["streams"])
             task = catalogue.task(meta["task_id"])
-            summary["task_modalities"] = instructions_mod.task_modalities_check(task, present).to_json()
+            summary["task_modalities"] = task_modalities_check(task, present).to_json()
         return {"language": "language.h5"}, summary
 
     record, cached = run_cached(ctx.cache, Stage.LANGUAGE.value, key, compute)

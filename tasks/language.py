@@ -139,7 +139,7 @@ def dataset_summary(records: list[dict[str, Any]], catalogue: Any) -> tuple[dict
 
     Args:
         records: Every episode's build record (rejected ones are left out).
-        catalogue: The task catalogue (``tasks.instructions.TaskCatalogue``).
+        catalogue: The task catalogue (``tasks.task_catalogue.TaskCatalogue``).
 
     Returns:
         ``({"episodes", "with_instruction", "with_narrations", "with_captions", "multi_annotator",

@@ -126,6 +126,7 @@ class Stage(str, Enum):
     PROCESS = "process"
     SPLITS = "splits"
     EXPORT_HDF5 = "export_hdf5"
+    EXPORT_RLDS = "export_rlds"
     REPORT = "report"
 
 

@@ -73,8 +73,9 @@ def test_required_args(argv):
 
 def test_templates_draw_is_seeded_and_fills_slots(capsys):
     from flows.cli import main
-    from tasks.instructions import draw_template, load_catalogue
+    from tasks.instructions import draw_template
     from tasks.paths import CONF_ROOT
+    from tasks.task_catalogue import load_catalogue
 
     task = load_catalogue(CONF_ROOT / "language" / "tasks.yaml").task("pick_place_block")
     argv = ["templates", "draw", "--task", "pick_place_block", "--episode", "e-17", "--seed", "3"]

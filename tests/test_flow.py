@@ -134,7 +134,7 @@ def test_raw_untouched(sim: Path, first: dict):
 def test_second_build_recomputes_nothing_per_episode(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
     again = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
-    for stage in (*PER_EPISODE, "export_hdf5"):
+    for stage in (*PER_EPISODE, "export_hdf5", "export_rlds"):
         computed, cached = _counts(again, stage)
         assert computed == 0, stage
         assert cached == _counts(first["report"], stage)[0], stage
@@ -625,3 +625,34 @@ def test_task_missing_a_required_modality_is_rejected(sim: Path, first: dict, tm
     )
     ok = next(e for e in rep["episodes"] if e["status"] == "ok")
     assert ok["checks"]["task_modalities"]["passed"]
+
+
+def test_rlds_export_carries_the_same_steps_and_language_as_hdf5(first: dict):
+    import tensorflow_datasets as tfds
+
+    rep = first["report"]
+    export = first_export(first, rep)
+    ds_dir = export / "rlds" / rep["dataset"] / rep["version"]
+    assert (ds_dir / "dataset_info.json").is_file() and _counts(rep, "export_rlds") == (1, 0)
+    builder = tfds.builder_from_directory(str(ds_dir))
+    by_split: dict[str, list[str]] = {}
+    for e in rep["episodes"]:
+        if e["split"]:
+            by_split.setdefault(e["split"], []).append(e["episode_id"])
+    for split, ids in by_split.items():
+        assert builder.info.splits[split].num_examples == len(ids)
+    split, ids = next(iter(sorted(by_split.items())))
+    for episode in tfds.as_numpy(builder.as_dataset(split=split)):
+        eid = episode["episode_metadata"]["episode_id"].decode()
+        steps = list(episode["steps"])
+        with h5py.File(export / "hdf5" / split / f"{eid}.h5", "r") as f:
+            assert len(steps) == f["timestamps_ns"].shape[0]
+            narration, caption = _strings(f["language"]["narration"]), _strings(f["language"]["caption"])
+            actions = f["actions"][()].astype(np.float32)
+            instruction = f.attrs["language_instruction"]
+        assert [s["language_narration"].decode() for s in steps] == narration
+        assert [s["language_caption"].decode() for s in steps] == caption
+        assert all(s["language_instruction"].decode() == instruction for s in steps)
+        np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), actions)
+        assert steps[0]["is_first"] and steps[-1]["is_last"] and not any(s["is_last"] for s in steps[:-1])
+        assert eid in ids

@@ -1,3 +1,5 @@
+"""Tier 1 language: the task catalogue (tasks/task_catalogue.py) and instruction checks (tasks/instructions.py)."""
+
 from __future__ import annotations
 
 from collections import Counter
@@ -7,23 +9,25 @@ import pytest
 import yaml
 
 from tasks.instructions import (
-    MODALITIES,
     InstructionCheck,
-    TaskCatalogue,
-    TaskSpec,
     TemplateMatch,
     check_instruction,
     draw_template,
-    load_catalogue,
     match_template,
-    modality_matrix,
-    modality_matrix_markdown,
     template_shares,
-    template_slots,
 )
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT
 from tasks.simulate.language import TEMPLATES as SIM_TEMPLATES
+from tasks.task_catalogue import (
+    MODALITIES,
+    TaskCatalogue,
+    TaskSpec,
+    load_catalogue,
+    modality_matrix,
+    modality_matrix_markdown,
+    template_slots,
+)
 
 CATALOGUE_PATH = CONF_ROOT / "language" / "tasks.yaml"
 PICK_PLACE_TEMPLATES = {
@@ -528,7 +532,7 @@ def test_modality_matrix_markdown(catalogue: TaskCatalogue):
 
 
 def test_task_modalities_check_names_what_is_missing():
-    from tasks.instructions import task_modalities_check
+    from tasks.task_catalogue import task_modalities_check
     from tasks.vocab import Check, Severity
 
     task = load_catalogue(CONF_ROOT / "language" / "tasks.yaml").task("scoop_into_container")

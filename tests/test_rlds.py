@@ -1,0 +1,398 @@
+"""RLDS export: hand-built HDF5 export episodes through the TFDS builder and back, offline."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
+
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import socket  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import tensorflow_datasets as tfds  # noqa: E402
+from tensorflow_datasets.core.utils import gcs_utils  # noqa: E402
+
+from tasks.rlds import (  # noqa: E402
+    RldsSpec,
+    features_dict,
+    read_back,
+    read_episode,
+    resize_depth,
+    spec_from_export,
+    write_rlds,
+)
+
+MODALITIES = (
+    "rgb_primary",
+    "rgb_wrist",
+    "depth_primary",
+    "joint_positions",
+    "joint_velocities",
+    "gripper_width",
+    "force_torque",
+)
+VECTOR_DIMS = {"joint_positions": 7, "joint_velocities": 7, "gripper_width": 1, "force_torque": 6}
+INSTRUCTION = "pick up the crème brûlée"
+HOLE = (slice(10, 20), slice(30, 40))  # a depth hole block in the 64x64 source
+
+# episode_id -> (split, T, success, has_wrist)
+EPISODES = {
+    "ep_train_0": ("train", 5, True, True),
+    "ep_train_1": ("train", 6, False, False),
+    "ep_train_2": ("train", 7, True, False),
+    "ep_val_0": ("val", 8, False, False),
+}
+
+
+def _primary(T: int) -> np.ndarray:
+    y, x = np.mgrid[0:64, 0:64]
+    frames = [np.stack([x * 4 + t, y * 4 + t, np.full_like(x, 100 + t)], axis=-1) for t in range(T)]
+    return np.clip(np.stack(frames), 0, 255).astype(np.uint8)
+
+
+def _depth(T: int) -> np.ndarray:
+    y, x = np.mgrid[0:64, 0:64]
+    frames = []
+    for t in range(T):
+        d = (0.5 + 0.001 * x + 0.002 * y + 0.01 * t).astype(np.float32)
+        d[HOLE] = 0.0
+        d[50, 5] = 0.0
+        frames.append(d)
+    return np.stack(frames)
+
+
+def _strings(values: list[str]) -> np.ndarray:
+    return np.array(values, dtype=object)
+
+
+def _episode_data(eid: str, T: int, success: bool, has_wrist: bool, seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    narration = ["" if t % 2 == 0 else f"reach for the crème brûlée ({t})" for t in range(T)]
+    caption = ["" if t < 2 else "a robot arm above a table — 桌子" for t in range(T)]
+    wrist = rng.integers(0, 256, (T, 32, 32, 3), dtype=np.uint8)
+    meta = {
+        "episode_id": eid,
+        "task_id": "pick_dessert",
+        "robot": "panda",
+        "success": success,
+        "calibration_id": "rig1-2026-01",
+        "calibration_revision": 3,
+        "urdf_sha256": "ab" * 32,
+        "split": EPISODES[eid][0],
+        "consistency": {"ok": True, "lag_ms": 1.5, "checks": ["a", "b"]},
+        "quality": {"duration_s": T / 10, "n_grasps": 1},
+        "review": None,
+        "note": "crème",
+    }
+    return {
+        "timestamps_ns": np.arange(T, dtype=np.int64) * 100_000_000 + 1_700_000_000_000_000_000,
+        "rgb_primary": _primary(T),
+        "rgb_wrist": wrist if has_wrist else np.zeros_like(wrist),
+        "depth_primary": _depth(T),
+        **{n: rng.normal(size=(T, d)) for n, d in VECTOR_DIMS.items()},
+        "state": rng.normal(size=(T, 7)),
+        "actions": rng.normal(size=(T, 7)),
+        "action_joint": rng.normal(size=(T, 7)),
+        "mask": np.array([True, has_wrist, True, True, True, True, True]),
+        "narration": narration,
+        "narration_mask": np.array([bool(s) for s in narration]),
+        "narration_sources": ["annotator_a" if s else "" for s in narration],
+        "caption": caption,
+        "caption_mask": np.array([bool(s) for s in caption]),
+        "caption_model": ["captioner-v1" if s else "" for s in caption],
+        "relevance": np.array([0.25 * t if narration[t] else np.nan for t in range(T)], np.float32),
+        "metadata": meta,
+        "metadata_json": json.dumps(meta, sort_keys=True),
+        "success": success,
+    }
+
+
+def _write_episode(path: Path, d: dict[str, Any]) -> None:
+    """One export episode in the layout of tasks/export_hdf5.py (contract 2.2)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "export-episode/1"
+        f.attrs["language_instruction"] = INSTRUCTION
+        f.create_dataset("timestamps_ns", data=d["timestamps_ns"])
+        obs = f.create_group("observations")
+        for name in MODALITIES:
+            obs.create_dataset(name, data=d[name], compression="gzip")
+        obs.create_dataset("state", data=d["state"])
+        f.create_dataset("actions", data=d["actions"])
+        f.create_dataset("action_joint", data=d["action_joint"])
+        f.create_dataset("modality_mask", data=d["mask"])
+        f["modality_mask"].attrs["names"] = np.array(MODALITIES, dtype=h5py.string_dtype())
+        lang = f.create_group("language")
+        for key in ("narration", "narration_sources", "caption", "caption_model"):
+            lang.create_dataset(key, data=_strings(d[key]), dtype=h5py.string_dtype())
+        for key in ("narration_mask", "caption_mask", "relevance"):
+            lang.create_dataset(key, data=d[key])
+        f.create_dataset("metadata", data=d["metadata_json"], dtype=h5py.string_dtype())
+
+
+@contextlib.contextmanager
+def _no_network() -> Iterator[list[str]]:
+    """Every socket connection, DNS lookup and TFDS GCS probe is recorded and refused."""
+    attempts: list[str] = []
+
+    def refuse(what: str):
+        def fn(*args: Any, **kwargs: Any) -> Any:
+            attempts.append(f"{what}{args[1:] if what.startswith('socket.') else args}")
+            raise OSError(f"network disabled in tests: {what}")
+
+        return fn
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(socket.socket, "connect", refuse("socket.connect"))
+        mp.setattr(socket.socket, "connect_ex", refuse("socket.connect_ex"))
+        mp.setattr(socket, "create_connection", refuse("create_connection"))
+        mp.setattr(socket, "getaddrinfo", refuse("getaddrinfo"))
+        mp.setattr(gcs_utils, "exists", refuse("gcs_utils.exists"))
+        yield attempts
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict[str, Any]]]:
+    root = tmp_path_factory.mktemp("export")
+    data = {}
+    for i, (eid, (split, T, success, wrist)) in enumerate(EPISODES.items()):
+        data[eid] = _episode_data(eid, T, success, wrist, seed=i)
+        _write_episode(root / "hdf5" / split / f"{eid}.h5", data[eid])
+    return root, data
+
+
+@pytest.fixture(scope="module")
+def built(export, tmp_path_factory) -> dict[str, Any]:
+    root, _ = export
+    spec = spec_from_export(root, name="databuild_demo", version="1.0.0")
+    data_dir = tmp_path_factory.mktemp("tfds")
+    with _no_network() as attempts:
+        ds_dir = write_rlds(root, data_dir, spec)
+    return {"spec": spec, "data_dir": data_dir, "ds_dir": ds_dir, "attempts": attempts}
+
+
+@pytest.fixture(scope="module")
+def native(export, tmp_path_factory) -> dict[str, Any]:
+    """Every image already at its target size: nothing is resized."""
+    root, _ = export
+    sizes = {"rgb_primary": (64, 64), "rgb_wrist": (32, 32), "depth_primary": (64, 64)}
+    spec = spec_from_export(root, sizes, name="databuild_native", version="0.1.0")
+    with _no_network() as attempts:
+        ds_dir = write_rlds(root, tmp_path_factory.mktemp("tfds_native"), spec)
+    return {"spec": spec, "ds_dir": ds_dir, "attempts": attempts}
+
+
+def _episodes(ds_dir: Path, split: str) -> dict[str, dict[str, Any]]:
+    out = {}
+    for ep in read_back(ds_dir, split):
+        meta = {k: v.numpy() for k, v in ep["episode_metadata"].items()}
+        out[meta["episode_id"].decode()] = {"meta": meta, "steps": list(tfds.as_numpy(ep["steps"]))}
+    return out
+
+
+@pytest.fixture(scope="module")
+def read(built) -> dict[str, dict[str, Any]]:
+    return {**_episodes(built["ds_dir"], "train"), **_episodes(built["ds_dir"], "val")}
+
+
+def test_spec_from_export(export):
+    spec = spec_from_export(export[0], name="databuild_demo", version="1.0.0")
+    assert spec.modality_names == MODALITIES
+    assert spec.camera_names == ("rgb_primary", "rgb_wrist")
+    assert spec.depth_names == ("depth_primary",)
+    assert spec.image_sizes == {"rgb_primary": (256, 256), "rgb_wrist": (128, 128), "depth_primary": (256, 256)}
+    assert spec.vector_dims == VECTOR_DIMS
+    assert spec.n_joints == 7
+    with pytest.raises(ValueError, match="snake_case"):
+        RldsSpec("Databuild-Demo", "1.0.0", {}, (), {}, (), 7)
+    with pytest.raises(ValueError):
+        RldsSpec("databuild_demo", "1.0", {}, (), {}, (), 7)
+
+
+def test_features_are_rlds_shaped(built):
+    feats = features_dict(built["spec"])
+    assert set(feats) == {"steps", "episode_metadata"}
+    assert isinstance(feats["steps"], tfds.features.Dataset)
+    step = feats["steps"].feature
+    for key in ("observation", "action", "is_first", "is_last", "is_terminal", "reward", "discount"):
+        assert key in step
+    assert step["observation"]["rgb_primary"].shape == (256, 256, 3)
+    assert step["observation"]["rgb_wrist"].shape == (128, 128, 3)
+    assert step["observation"]["depth_primary"].shape == (256, 256)
+
+
+def test_dataset_lands_in_data_dir_and_reads_back(built):
+    ds_dir = built["ds_dir"]
+    assert ds_dir == built["data_dir"] / "databuild_demo" / "1.0.0"
+    assert (ds_dir / "dataset_info.json").is_file() and (ds_dir / "features.json").is_file()
+    builder = tfds.builder_from_directory(str(ds_dir))
+    assert builder.info.splits["train"].num_examples == 3
+    assert builder.info.splits["val"].num_examples == 1
+    assert set(builder.info.splits) == {"train", "val"}
+    assert sum(1 for _ in read_back(ds_dir, "train")) == 3
+    assert sum(1 for _ in read_back(ds_dir, "val")) == 1
+    # the way Octo opens it: by name under the data dir, without the builder code
+    with _no_network() as attempts:
+        by_name = tfds.builder("databuild_demo", data_dir=str(built["data_dir"]))
+        assert by_name.info.splits["train"].num_examples == 3
+    assert attempts == []
+
+
+def test_build_never_touches_network(export, tmp_path):
+    root, _ = export
+    spec = spec_from_export(root, name="databuild_offline", version="1.0.0")
+    with _no_network() as attempts:
+        with pytest.raises(OSError, match="network disabled"):
+            socket.create_connection(("127.0.0.1", 9), timeout=1)  # the guard is live
+        attempts.clear()
+        ds_dir = write_rlds(root, tmp_path, spec)
+        assert sum(1 for _ in read_back(ds_dir, "val")) == 1
+        shard = ds_dir / "databuild_offline-val.tfrecord-00000-of-00001"
+        before = shard.stat().st_mtime_ns
+        assert write_rlds(root, tmp_path, spec) == ds_dir  # same version: reused, not rewritten
+        assert shard.stat().st_mtime_ns == before
+        assert write_rlds(root, tmp_path, spec, overwrite=True) == ds_dir
+        assert shard.stat().st_mtime_ns != before  # overwrite regenerates
+        assert sum(1 for _ in read_back(ds_dir, "train")) == 3
+    assert attempts == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["databuild_offline"]  # no downloads/ left behind
+
+
+def test_steps_round_trip(export, read):
+    _, data = export
+    assert set(read) == set(EPISODES)
+    for eid, d in data.items():
+        steps = read[eid]["steps"]
+        T = EPISODES[eid][1]
+        assert len(steps) == T
+        for t, s in enumerate(steps):
+            o = s["observation"]
+            np.testing.assert_array_equal(s["action"], d["actions"][t].astype(np.float32))
+            np.testing.assert_array_equal(s["action_joint"], d["action_joint"][t].astype(np.float32))
+            np.testing.assert_array_equal(o["state"], d["state"][t].astype(np.float32))
+            for name in VECTOR_DIMS:
+                assert o[name].dtype == np.float32
+                np.testing.assert_array_equal(o[name], d[name][t].astype(np.float32))
+            np.testing.assert_array_equal(o["modality_mask"], d["mask"])
+            assert s["language_instruction"].decode() == INSTRUCTION
+            assert s["language_narration"].decode() == d["narration"][t]
+            assert s["language_narration_sources"].decode() == d["narration_sources"][t]
+            assert s["language_caption"].decode() == d["caption"][t]
+            assert s["language_caption_model"].decode() == d["caption_model"][t]
+            assert s["language_narration_mask"] == d["narration_mask"][t]
+            assert s["language_caption_mask"] == d["caption_mask"][t]
+            np.testing.assert_array_equal(s["language_relevance"], d["relevance"][t])  # NaN == NaN here
+            assert s["timestamp_ns"] == d["timestamps_ns"][t]
+            assert s["discount"] == 1.0
+    assert read["ep_train_0"]["steps"][1]["language_narration"].decode() == "reach for the crème brûlée (1)"
+    assert read["ep_train_0"]["steps"][0]["language_narration"] == b""
+
+
+@pytest.mark.parametrize("eid,success", [("ep_train_0", True), ("ep_val_0", False)])
+def test_episode_flags_and_reward(read, eid, success):
+    steps = read[eid]["steps"]
+    T = len(steps)
+    assert [bool(s["is_first"]) for s in steps] == [True] + [False] * (T - 1)
+    assert [bool(s["is_last"]) for s in steps] == [False] * (T - 1) + [True]
+    assert [bool(s["is_terminal"]) for s in steps] == [False] * (T - 1) + [success]
+    assert [float(s["reward"]) for s in steps] == [0.0] * (T - 1) + [1.0 if success else 0.0]
+
+
+def test_images_resized_to_target(export, read):
+    _, data = export
+    for eid, d in data.items():
+        for t, s in enumerate(read[eid]["steps"]):
+            img = s["observation"]["rgb_primary"]
+            assert img.shape == (256, 256, 3) and img.dtype == np.uint8
+            src_mean = d["rgb_primary"][t].reshape(-1, 3).mean(axis=0)
+            np.testing.assert_allclose(img.reshape(-1, 3).mean(axis=0), src_mean, atol=1.0)
+            wrist = s["observation"]["rgb_wrist"]
+            assert wrist.shape == (128, 128, 3)
+            if not EPISODES[eid][3]:
+                assert not wrist.any()  # the missing camera stays zeros, its mask False
+    mask = read["ep_train_1"]["steps"][0]["observation"]["modality_mask"]
+    assert not mask[MODALITIES.index("rgb_wrist")] and mask[MODALITIES.index("rgb_primary")]
+
+
+def test_images_at_target_size_are_pixel_exact(export, native):
+    _, data = export
+    for eid, ep in _episodes(native["ds_dir"], "train").items():
+        for t, s in enumerate(ep["steps"]):
+            np.testing.assert_array_equal(s["observation"]["rgb_primary"], data[eid]["rgb_primary"][t])
+            np.testing.assert_array_equal(s["observation"]["rgb_wrist"], data[eid]["rgb_wrist"][t])
+            np.testing.assert_array_equal(s["observation"]["depth_primary"], data[eid]["depth_primary"][t])
+    assert native["attempts"] == []
+
+
+def test_depth_nearest_keeps_holes_and_values(export, read):
+    _, data = export
+    for eid, d in data.items():
+        for t, s in enumerate(read[eid]["steps"]):
+            src, out = d["depth_primary"][t], s["observation"]["depth_primary"]
+            assert out.shape == (256, 256) and out.dtype == np.float32
+            assert (out[40:80, 120:160] == 0.0).all()  # the 10:20, 30:40 hole block, x4
+            assert (out[200:204, 20:24] == 0.0).all()  # the single-pixel hole at (50, 5)
+            assert (out[100:104, 100:104] == src[25, 25]).all()  # a real depth keeps its exact value
+            assert set(np.unique(out)) <= set(np.unique(src))  # nothing blended
+            assert np.count_nonzero(out == 0) == 16 * np.count_nonzero(src == 0)
+    # a non-integer ratio still only picks source values
+    src = data["ep_train_0"]["depth_primary"][0]
+    assert set(np.unique(resize_depth(src, (100, 90)))) <= set(np.unique(src))
+
+
+def test_episode_metadata(export, read, built):
+    _, data = export
+    for eid, d in data.items():
+        m, meta = read[eid]["meta"], d["metadata"]
+        for key in ("episode_id", "task_id", "robot", "calibration_id", "urdf_sha256"):
+            assert m[key].decode() == meta[key]
+        assert m["calibration_revision"] == meta["calibration_revision"]
+        assert bool(m["success"]) is meta["success"]
+        assert m["metadata_json"].decode() == d["metadata_json"]
+        assert json.loads(m["metadata_json"].decode()) == meta
+    assert built["attempts"] == []
+
+
+def test_multiple_shards(export, tmp_path):
+    root, _ = export
+    train_only = tmp_path / "export"
+    shutil.copytree(root / "hdf5" / "train", train_only / "hdf5" / "train")
+    spec = spec_from_export(train_only, name="databuild_shards", version="1.0.0")
+    with pytest.raises(ValueError, match="num_shards=4"):
+        write_rlds(train_only, tmp_path / "tfds", spec, num_shards=4)
+    with _no_network() as attempts:
+        ds_dir = write_rlds(train_only, tmp_path / "tfds", spec, num_shards=3)
+    assert attempts == []
+    shards = sorted(p.name for p in ds_dir.glob("databuild_shards-train.tfrecord-*"))
+    assert shards == [f"databuild_shards-train.tfrecord-0000{i}-of-00003" for i in range(3)]
+    builder = tfds.builder_from_directory(str(ds_dir))
+    assert builder.info.splits["train"].num_shards == 3
+    assert set(_episodes(ds_dir, "train")) == {"ep_train_0", "ep_train_1", "ep_train_2"}
+
+
+def test_null_metadata_and_mismatched_spec(export, tmp_path):
+    root, data = export
+    d = dict(data["ep_val_0"])
+    meta = {**d["metadata"], "episode_id": "ep_nulls", "calibration_id": None, "calibration_revision": None}
+    d["metadata_json"] = json.dumps(meta)
+    path = tmp_path / "ep_nulls.h5"
+    _write_episode(path, d)
+    spec = spec_from_export(root)
+    eid, example = read_episode(path, spec)
+    assert eid == "ep_nulls"
+    m = example["episode_metadata"]
+    assert m["calibration_id"] == "" and m["calibration_revision"] == -1 and m["metadata_json"] == d["metadata_json"]
+    other = RldsSpec(
+        "x", "1.0.0", spec.image_sizes, spec.depth_names, spec.vector_dims, spec.modality_names[::-1], spec.n_joints
+    )
+    with pytest.raises(ValueError, match="modality_mask names"):
+        read_episode(path, other)
