@@ -648,10 +648,15 @@ def test_rlds_export_carries_the_same_steps_and_language_as_hdf5(first: dict):
         with h5py.File(export / "hdf5" / split / f"{eid}.h5", "r") as f:
             assert len(steps) == f["timestamps_ns"].shape[0]
             narration, caption = _strings(f["language"]["narration"]), _strings(f["language"]["caption"])
+            sources, model = _strings(f["language"]["narration_sources"]), _strings(f["language"]["caption_model"])
+            relevance = f["language"]["relevance"][()]
             actions = f["actions"][()].astype(np.float32)
             instruction = f.attrs["language_instruction"]
         assert [s["language_narration"].decode() for s in steps] == narration
         assert [s["language_caption"].decode() for s in steps] == caption
+        assert [s["language_narration_sources"].decode() for s in steps] == sources
+        assert [s["language_caption_model"].decode() for s in steps] == model
+        np.testing.assert_array_equal(np.array([s["language_relevance"] for s in steps]), relevance)
         assert all(s["language_instruction"].decode() == instruction for s in steps)
         np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), actions)
         assert steps[0]["is_first"] and steps[-1]["is_last"] and not any(s["is_last"] for s in steps[:-1])
