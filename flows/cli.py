@@ -94,7 +94,7 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
     for n in report.get("notes", []):
         con.print(f"note: {n}")
     con.print(f"processed episodes: {out_root / 'processed'}")
-    con.print(f"export:             {export}  (hdf5/, report.json, splits.json, review_queue.csv)")
+    con.print(f"export:             {export}  (hdf5/, rlds/, report.json, splits.json, review_queue.csv, tasks.md)")
 
 
 def _build(args: argparse.Namespace) -> int:
