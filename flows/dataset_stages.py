@@ -22,6 +22,7 @@ from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
 from tasks.report import build_report, modality_spec_markdown, review_queue_csv, stage_totals
 from tasks.reviews import apply_reviews, exportable, parse_reviews
+from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
 from tasks.task_catalogue import load_catalogue, modality_matrix_markdown
 from tasks.vocab import CONSISTENCY_CHECKS, Check, Stage, Status
 
@@ -106,14 +107,15 @@ def _export_rlds(staging: Path, ctx: BuildContext, dataset: str, version: str, h
     t0 = time.perf_counter()
     if not hdf5_keys:
         return {"computed": 0, "cached": 0, "seconds": 0.0}
-    from tasks import rlds  # tensorflow loads only when there is something to write
 
     inputs = {"episodes": sorted(hdf5_keys), "dataset": dataset, "version": version}
-    key = stage_key(Stage.EXPORT_RLDS.value, rlds.STAGE_VERSION, {}, inputs)
+    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, {}, inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        spec = rlds.spec_from_export(staging, name=dataset, version=version)
-        out = rlds.write_rlds(staging, d, spec)
+        from tasks.rlds import builder  # tensorflow loads only when there is something to write
+
+        spec = builder.spec_from_export(staging, name=dataset, version=version)
+        out = builder.write_rlds(staging, d, spec)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
 

@@ -21,7 +21,7 @@ import pytest  # noqa: E402
 import tensorflow_datasets as tfds  # noqa: E402
 from tensorflow_datasets.core.utils import gcs_utils  # noqa: E402
 
-from tasks.rlds import (  # noqa: E402
+from tasks.rlds.builder import (  # noqa: E402
     RldsSpec,
     features_dict,
     read_back,

@@ -1,37 +1,12 @@
-"""RLDS export (TFDS) of the HDF5 export episodes, for Octo/OpenVLA-style loaders."""
+"""RLDS export (TFDS) of the HDF5 export episodes, for Octo/OpenVLA-style loaders.
+
+The builder is in ``tasks.rlds.builder`` (importing it loads tensorflow); this package module
+holds only what a build needs without it, so a cached rebuild never pays for the import.
+"""
 
 from __future__ import annotations
 
-from tasks.rlds.builder import (
-    DEFAULT_IMAGE_SIZE,
-    STAGE_VERSION,
-    WRIST_IMAGE_SIZE,
-    DatabuildRlds,
-    RldsSpec,
-    episode_files,
-    features_dict,
-    make_builder,
-    read_back,
-    read_episode,
-    resize_depth,
-    resize_rgb,
-    spec_from_export,
-    write_rlds,
-)
+#: Bumped when what the RLDS export writes changes (its cache key includes it).
+STAGE_VERSION = 1
 
-__all__ = [
-    "DEFAULT_IMAGE_SIZE",
-    "STAGE_VERSION",
-    "WRIST_IMAGE_SIZE",
-    "DatabuildRlds",
-    "RldsSpec",
-    "episode_files",
-    "features_dict",
-    "make_builder",
-    "read_back",
-    "read_episode",
-    "resize_depth",
-    "resize_rgb",
-    "spec_from_export",
-    "write_rlds",
-]
+__all__ = ["STAGE_VERSION"]

@@ -30,8 +30,6 @@ from PIL import Image
 
 from tasks.vocab import Split
 
-STAGE_VERSION = 1
-
 #: Target (H, W) of a camera when the caller names none; cameras whose name contains "wrist" get
 #: :data:`WRIST_IMAGE_SIZE` (the sizes Octo's primary and wrist tokenizers are trained at).
 DEFAULT_IMAGE_SIZE: tuple[int, int] = (256, 256)
