@@ -126,12 +126,12 @@ def _export_rlds(staging: Path, ctx: BuildContext, dataset: str, version: str, h
     return {"computed": 0 if cached else 1, "cached": 1 if cached else 0, "seconds": round(time.perf_counter() - t0, 4)}
 
 
-def tasks_markdown(catalogue: Any) -> str:
+def tasks_markdown(catalogue: Any, modalities: tuple[str, ...]) -> str:
     """``tasks.md`` of the export: the task catalogue's templates and its task-modality matrix."""
     lines = ["# Tasks", "", "Instruction templates per task (`conf/language/tasks.yaml`).", ""]
     for t in catalogue.tasks:
         lines.append(f"- `{t.id}` ({t.family}): " + "; ".join(f"`{k}` {v}" for k, v in t.templates.items()))
-    lines += ["", "## Task-modality matrix", "", modality_matrix_markdown(catalogue), ""]
+    lines += ["", "## Task-modality matrix", "", modality_matrix_markdown(catalogue, modalities), ""]
     return "\n".join(lines)
 
 
@@ -248,8 +248,8 @@ def assemble_dataset(
         previews = _copy_previews(records, staging)
         write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
-        catalogue = load_catalogue(ctx.language_conf("tasks.yaml"))
-        write_bytes_atomic(staging / "tasks.md", tasks_markdown(catalogue).encode())
+        catalogue = load_catalogue(ctx.language_conf("tasks.yaml"), ctx.spec.names)
+        write_bytes_atomic(staging / "tasks.md", tasks_markdown(catalogue, ctx.spec.names).encode())
         language, language_notes = language_mod.dataset_summary(records, catalogue)
         write_json_atomic(staging / "conventions.json", conventions(ctx.cfg))
         _copy_assets(records, ctx, staging)

@@ -307,10 +307,8 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
         "cameras": {n: c.model_dump(mode="json") for n, c in calib.cameras.items()},
         "gripper_marker": calib.gripper_marker.model_dump(mode="json") if calib.gripper_marker else None,
     }
-    robot_conf, _ = ctx.robot_conf(str(rec["metadata"]["robot"]))
-    max_width = float(robot_conf.get("gripper", {}).get("max_width", 0.08))
     calib_slice["force_torque"] = calib.force_torque.model_dump(mode="json") if calib.force_torque else None
-    # the kinematics key covers the URDF, the robot conf and the features slice the checks use
+    # the kinematics key covers the URDF, the robot conf and the grasp events (features slice) the checks use
     inputs = {"align": _key_of(rec, Stage.ALIGN), "kinematics": _key_of(rec, Stage.KINEMATICS), "calib": calib_slice}
     key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
 
@@ -319,8 +317,14 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
         names = attrs.get("joint_positions", {}).get("names")
         urdf = resolve_urdf(ctx.calib_root, ctx.conf_root, calib.robot.urdf)
         robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
-        p = consistency_mod.params(ctx.cfg.consistency, ctx.cfg.features, max_width)
-        result = consistency_mod.consistency_checks(aligned, robot, calib, p)
+        features = read_groups(Path(rec["paths"]["kinematics"]))["features"]
+        result = consistency_mod.consistency_checks(
+            aligned,
+            robot,
+            calib,
+            consistency_mod.params(ctx.cfg.consistency),
+            grasp_close_ns=features["grasp_close_ns"],
+        )
         outputs = {}
         for name, img in result.previews.items():
             outputs[f"preview:{name}"] = f"{name}.png"
@@ -378,7 +382,7 @@ def language(rec: Record, ctx: BuildContext) -> Record:
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         with h5py.File(rec["paths"]["aligned"], "r") as f:
-            timestamps = f["timestamps_ns"][()]
+            timestamps, present = f["timestamps_ns"][()], list(f["streams"])
         features = read_groups(Path(rec["paths"]["kinematics"])).get("features", {})
         arrays, summary = language_mod.language_per_step(
             timestamps,
@@ -391,12 +395,10 @@ def language(rec: Record, ctx: BuildContext) -> Record:
         )
         with h5py.File(d / "language.h5", "w") as f:
             write_groups(f, {"language": arrays})
-        catalogue = load_catalogue(catalogue_path)
+        catalogue = load_catalogue(catalogue_path, ctx.spec.names)
         check = instructions_mod.instruction_result(catalogue, rec["language_instruction"], meta)
         summary = {**summary, "instruction": check, "task_modalities": None}
         if meta.get("task_id") in catalogue.ids:
-            with h5py.File(rec["paths"]["aligned"], "r") as f:
-                present = list(f["streams"])
             task = catalogue.task(meta["task_id"])
             summary["task_modalities"] = task_modalities_check(task, present).to_json()
         return {"language": "language.h5"}, summary

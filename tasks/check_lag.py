@@ -108,12 +108,13 @@ def resample(ts_ns: np.ndarray, x: np.ndarray, grid_ns: np.ndarray) -> np.ndarra
 
 
 def _clean(ts_ns: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop non-finite samples and sort by time."""
+    """Drop samples with any non-finite value and sort by time; ``x`` is (N,) or (N, C)."""
     ts_ns = np.asarray(ts_ns, dtype=np.int64).ravel()  # (N,)
-    x = np.asarray(x, dtype=np.float64).ravel()  # (N,)
-    if ts_ns.shape != x.shape:
+    x = np.asarray(x, dtype=np.float64)
+    x = x.ravel() if x.ndim <= 1 else x  # (N,) or (N, C)
+    if ts_ns.shape[0] != x.shape[0]:
         raise ValueError(f"timestamps {ts_ns.shape} and values {x.shape} differ in length")
-    keep = np.isfinite(x)  # (N,)
+    keep = np.isfinite(x) if x.ndim == 1 else np.isfinite(x).all(axis=1)  # (N,)
     ts_ns, x = ts_ns[keep], x[keep]
     order = np.argsort(ts_ns, kind="stable")  # (N',)
     return ts_ns[order], x[order]
@@ -286,13 +287,8 @@ def force_departure(
     Returns:
         ``(grid_ns (M,), signal (M,))``, or None when the force stream does not cover the window.
     """
-    ft_ns = np.asarray(ft_ns, dtype=np.int64)  # (N,)
-    force = np.asarray(force, dtype=np.float64)
+    ft_ns, force = _clean(ft_ns, force)
     force = force[:, None] if force.ndim == 1 else force  # (N, C)
-    keep = np.isfinite(force).all(axis=1)
-    ft_ns, force = ft_ns[keep], force[keep]
-    order = np.argsort(ft_ns, kind="stable")
-    ft_ns, force = ft_ns[order], force[order]
     half = round(params.contact_half_window_s * NS_PER_S)
     if ft_ns.size < 3 or ft_ns[0] > center_ns - half or ft_ns[-1] < center_ns + half:
         return None

@@ -30,6 +30,7 @@ from tasks.check_lag import (
     estimate_lag,
     finger_contact_times,
     force_contact_lag_at_contacts,
+    resample,
 )
 from tasks.check_projection import (
     ProjectionParams,
@@ -39,9 +40,8 @@ from tasks.check_projection import (
     marker_points_in_camera,
     project_points,
 )
-from tasks.config import ConsistencyConfig, FeaturesConfig
+from tasks.config import ConsistencyConfig
 from tasks.episode import AlignedEpisode
-from tasks.features import grasp_events_native
 from tasks.kinematics import RobotModel
 from tasks.validate_timing import CheckResult
 from tasks.vocab import NS_PER_S, Check
@@ -63,17 +63,16 @@ class ConsistencyResult:
 
 @dataclass(frozen=True)
 class ConsistencyParams:
-    """Every check's parameters, and how a grasp is found (the ``features`` settings)."""
+    """Every check's parameters."""
 
     projection: ProjectionParams
     geometry: GeometryParams
     lag: LagParams
     joint_offset: JointOffsetParams
-    grasp: dict[str, float]  # max_width, close_fraction, open_fraction, min_travel_m
 
 
-def params(cfg: ConsistencyConfig, features: FeaturesConfig, max_gripper_width: float) -> ConsistencyParams:
-    """The check functions' parameters from the ``consistency`` and ``features`` config."""
+def params(cfg: ConsistencyConfig) -> ConsistencyParams:
+    """The check functions' parameters from the ``consistency`` config."""
     return ConsistencyParams(
         projection=ProjectionParams(
             max_median_error_frac=cfg.projection_max_median_frac,
@@ -93,12 +92,6 @@ def params(cfg: ConsistencyConfig, features: FeaturesConfig, max_gripper_width: 
             camera_lag_threshold_s=cfg.camera_delay_max_s,
         ),
         joint_offset=JointOffsetParams(max_explained_frac=cfg.joint_offset_max_explained_frac),
-        grasp={
-            "max_width": float(max_gripper_width),
-            "close_fraction": features.grasp_close_fraction,
-            "open_fraction": features.grasp_open_fraction,
-            "min_travel_m": features.grasp_min_travel_m,
-        },
     )
 
 
@@ -120,12 +113,15 @@ def frame_times_ns(aligned: AlignedEpisode, name: str) -> tuple[np.ndarray, np.n
     return aligned.timestamps_ns - s.staleness_ns, s.valid  # (T,), (T,)
 
 
+def _interp(ts_ns: np.ndarray, data: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """(N, n) samples linearly interpolated at host times (``check_lag.resample`` per column), (F, n)."""
+    return np.stack([resample(ts_ns, data[:, j], t_ns) for j in range(data.shape[1])], axis=1)
+
+
 def joints_at(aligned: AlignedEpisode, t_ns: np.ndarray) -> np.ndarray:
     """Joint positions linearly interpolated from the native stream at arbitrary host times."""
     nat = aligned.native["joint_positions"]
-    rel = (nat.timestamps_ns - nat.timestamps_ns[0]).astype(np.float64)  # (N,) keeps ns precision
-    x = (t_ns - nat.timestamps_ns[0]).astype(np.float64)  # (F,)
-    return np.stack([np.interp(x, rel, nat.data[:, j]) for j in range(nat.data.shape[1])], axis=1)  # (F, n)
+    return _interp(nat.timestamps_ns, nat.data, t_ns)  # (F, n)
 
 
 def _marker(robot: RobotModel, q: np.ndarray, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -150,9 +146,7 @@ def joint_velocities_at(aligned: AlignedEpisode, t_ns: np.ndarray) -> np.ndarray
         nat_data, nat_ns = np.gradient(pos.data, rel, axis=0), pos.timestamps_ns
     else:
         nat_data, nat_ns = nat.data, nat.timestamps_ns
-    rel = (nat_ns - nat_ns[0]).astype(np.float64)  # (N,)
-    x = (np.asarray(t_ns) - nat_ns[0]).astype(np.float64)  # (F,)
-    return np.stack([np.interp(x, rel, nat_data[:, j]) for j in range(nat_data.shape[1])], axis=1)  # (F, n)
+    return _interp(nat_ns, nat_data, t_ns)  # (F, n)
 
 
 def ee_speed(robot: RobotModel, q: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
@@ -179,13 +173,13 @@ def image_motion(frames: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.n
     return mid, motion.astype(np.float64)
 
 
-def _force_lag(aligned: AlignedEpisode, p: ConsistencyParams) -> tuple[CheckResult, dict[str, Any]] | None:
+def _force_lag(
+    aligned: AlignedEpisode, p: ConsistencyParams, grasp_close_ns: np.ndarray
+) -> tuple[CheckResult, dict[str, Any]] | None:
     ft, width = aligned.native.get("force_torque"), aligned.native.get("gripper_width")
     if ft is None or width is None:
         return None
-    w = width.data[:, 0]
-    grasps = grasp_events_native(width.timestamps_ns, w, aligned.timestamps_ns, **p.grasp)
-    contacts = finger_contact_times(width.timestamps_ns, w, grasps.close_ns)  # (K,)
+    contacts = finger_contact_times(width.timestamps_ns, width.data[:, 0], grasp_close_ns)  # (K,)
     return force_contact_lag_at_contacts(ft.timestamps_ns, ft.data[:, :3], contacts, p.lag)
 
 
@@ -194,13 +188,18 @@ def consistency_checks(
     robot: RobotModel,
     calib: Calibration,
     p: ConsistencyParams,
+    *,
+    grasp_close_ns: np.ndarray,
 ) -> ConsistencyResult:
-    """Run every consistency check the episode's streams and calibration allow."""
+    """Run every consistency check the episode's streams and calibration allow.
+
+    ``grasp_close_ns`` (K,) are the grasp events the kinematics stage found (``features/grasp_close_ns``).
+    """
     checks: dict[str, CheckResult] = {}
     metrics: dict[str, Any] = {}
     previews: dict[str, np.ndarray] = {}
 
-    force = _force_lag(aligned, p)
+    force = _force_lag(aligned, p, np.asarray(grasp_close_ns, dtype=np.int64))
     if force is not None:
         checks[Check.FORCE_CONTACT_LAG.value], metrics[Check.FORCE_CONTACT_LAG.value] = force
 

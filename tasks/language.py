@@ -19,6 +19,7 @@ import yaml
 
 from tasks.annotations import AnnotationFile
 from tasks.captions import caption_per_step
+from tasks.instructions import template_shares
 from tasks.narration import merge_narrations, motion_offsets, narration_per_step
 from tasks.relevance import relevance_per_step
 from tasks.vocab import NS_PER_S
@@ -145,8 +146,6 @@ def dataset_summary(records: list[dict[str, Any]], catalogue: Any) -> tuple[dict
         ``({"episodes", "with_instruction", "with_narrations", "with_captions", "multi_annotator",
         "low_agreement", "out_of_vocabulary", "template_shares"}, notes)``.
     """
-    from tasks.instructions import template_shares
-
     kept = [r for r in records if r.get("status") != "rejected" and "language" in r]
     pairs = []
     for r in kept:

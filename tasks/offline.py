@@ -12,6 +12,7 @@ from pathlib import Path
 
 from tasks import align as align_mod
 from tasks import consistency as consistency_mod
+from tasks import derive as derive_mod
 from tasks.calibration import Calibration, index_calibrations, resolve_urdf
 from tasks.config import PipelineConfig, load_yaml
 from tasks.episode import AlignedEpisode, RawEpisode
@@ -59,12 +60,16 @@ def prepare(path: Path, calib_root: Path, cfg: PipelineConfig | None = None) -> 
 
 
 def check_consistency(p: Prepared, cfg: PipelineConfig | None = None) -> consistency_mod.ConsistencyResult:
-    """The consistency stage's checks on a prepared episode, with the robot's gripper width from conf."""
+    """The consistency stage's checks on a prepared episode, on the grasp events the kinematics stage would find."""
     cfg = cfg or PipelineConfig()
     robot_yaml = CONF_ROOT / cfg.robots_dir / str(p.raw.metadata["robot"]) / "robot.yaml"
     max_width = float(load_yaml(robot_yaml).get("gripper", {}).get("max_width", 0.08))
-    params = consistency_mod.params(cfg.consistency, cfg.features, max_width)
-    return consistency_mod.consistency_checks(p.aligned, p.robot, p.calib, params)
+    derived = derive_mod.derive(
+        p.aligned, p.robot, kin=cfg.kinematics, features=cfg.features, max_gripper_width=max_width
+    )
+    params = consistency_mod.params(cfg.consistency)
+    close_ns = derived.groups["features"]["grasp_close_ns"]
+    return consistency_mod.consistency_checks(p.aligned, p.robot, p.calib, params, grasp_close_ns=close_ns)
 
 
 def soft_fault_checks(path: Path, calib_root: Path, cfg: PipelineConfig | None = None) -> dict[str, CheckResult]:

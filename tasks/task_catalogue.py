@@ -10,25 +10,24 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
 from tasks.config import ConfigError, load_yaml
+from tasks.modality_spec import load_modality_spec
+from tasks.paths import CONF_ROOT
 from tasks.validate_timing import CheckResult
 from tasks.vocab import Check, Severity
 
-#: Modality names a task may require or record optionally (the order of conf/modalities.yaml).
-MODALITIES: tuple[str, ...] = (
-    "rgb_primary",
-    "rgb_wrist",
-    "depth_primary",
-    "joint_positions",
-    "joint_velocities",
-    "gripper_width",
-    "force_torque",
-)
+
+@lru_cache(maxsize=1)
+def project_modalities() -> tuple[str, ...]:
+    """The modality names a task may use by default: the project's spec (``conf/modalities.yaml``), in its order."""
+    return load_modality_spec(CONF_ROOT / "modalities.yaml").names
+
 
 TaskFamily = Literal["pick_place", "sorting", "tool_use", "articulated", "contact_rich", "multi_step"]
 SnakeName = Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]*$")]
@@ -123,17 +122,17 @@ def _task_problems(task: TaskSpec, allowed: frozenset[str]) -> list[str]:
     return problems
 
 
-def catalogue_problems(catalogue: TaskCatalogue, allowed: Iterable[str] = MODALITIES) -> list[tuple[str, str]]:
+def catalogue_problems(catalogue: TaskCatalogue, allowed: Iterable[str] | None = None) -> list[tuple[str, str]]:
     """Semantic problems of a structurally valid catalogue.
 
     Args:
         catalogue: The parsed catalogue.
-        allowed: Modality names a task may use.
+        allowed: Modality names a task may use (default: the project's spec).
 
     Returns:
         ``(task_id, problem)`` pairs, empty when the catalogue is usable.
     """
-    allowed = frozenset(allowed)
+    allowed = frozenset(project_modalities() if allowed is None else allowed)
     problems: list[tuple[str, str]] = []
     seen_tasks: set[str] = set()
     template_owner: dict[str, str] = {}
@@ -169,12 +168,12 @@ def _format_errors(path: Path, data: Any, err: ValidationError) -> str:
     return "; ".join(lines)
 
 
-def load_catalogue(path: Path | str, allowed_modalities: Iterable[str] = MODALITIES) -> TaskCatalogue:
+def load_catalogue(path: Path | str, allowed_modalities: Iterable[str] | None = None) -> TaskCatalogue:
     """Load and validate a task catalogue YAML file.
 
     Args:
         path: The catalogue file, e.g. ``CONF_ROOT / "language" / "tasks.yaml"``.
-        allowed_modalities: Modality names tasks may require or record optionally.
+        allowed_modalities: Modality names tasks may require or record optionally (default: the project's spec).
 
     Returns:
         The validated catalogue.
@@ -199,16 +198,17 @@ def load_catalogue(path: Path | str, allowed_modalities: Iterable[str] = MODALIT
 # --- dataset card ----------------------------------------------------------------------------
 
 
-def modality_matrix(catalogue: TaskCatalogue, modalities: Iterable[str] = MODALITIES) -> list[dict[str, str]]:
+def modality_matrix(catalogue: TaskCatalogue, modalities: Iterable[str] | None = None) -> list[dict[str, str]]:
     """One row per task: its id, family and whether each modality is required, optional or unused.
 
     Args:
         catalogue: The task catalogue.
-        modalities: The modality columns, in order.
+        modalities: The modality columns, in order (default: the project's spec).
 
     Returns:
         Rows like ``{"task_id": ..., "family": ..., "rgb_primary": "required", "rgb_wrist": "", ...}``.
     """
+    modalities = project_modalities() if modalities is None else tuple(modalities)
     rows = []
     for task in catalogue.tasks:
         row = {"task_id": task.id, "family": task.family}
@@ -219,18 +219,18 @@ def modality_matrix(catalogue: TaskCatalogue, modalities: Iterable[str] = MODALI
     return rows
 
 
-def modality_matrix_markdown(catalogue: TaskCatalogue, modalities: Iterable[str] = MODALITIES) -> str:
+def modality_matrix_markdown(catalogue: TaskCatalogue, modalities: Iterable[str] | None = None) -> str:
     """The task-by-modality matrix as a Markdown table for the dataset card.
 
     Args:
         catalogue: The task catalogue.
-        modalities: The modality columns, in order.
+        modalities: The modality columns, in order (default: the project's spec).
 
     Returns:
         A table (task, family, one column per modality; ``R`` required, ``o`` optional, blank
         unused) followed by a legend line, newline-terminated.
     """
-    modalities = tuple(modalities)
+    modalities = project_modalities() if modalities is None else tuple(modalities)
     cell = {"required": "R", "optional": "o", "": ""}
     lines = [
         "| " + " | ".join(("task", "family", *modalities)) + " |",

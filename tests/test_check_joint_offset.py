@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from tasks.check_joint_offset import JointOffsetParams, fit_joint_offset, joint_offset_check, marker_image_jacobian
 from tasks.check_projection import marker_points_in_camera, project_points
@@ -131,4 +130,3 @@ def test_camera_pose_is_a_real_view(robot):
     # guard for the fixture itself: the sweep stays in the image
     uv = _seen(robot, _trajectory()[0], _camera())
     assert np.isfinite(uv).all() and (uv > 0).all() and (uv < W).all()
-    assert Rotation.from_matrix(_camera()[:3, :3]).magnitude() > 0
