@@ -42,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("export", type=Path, help="export version folder (export/<dataset>/<version>)")
     v.add_argument("--targets", nargs="*", default=None, help="target names (default: every conf/targets/*.yaml)")
     v.add_argument("--max-episodes", type=int, default=100, help="episodes each loader reads per target")
+    v.add_argument("--frame-stride", type=int, default=1, help="decode the frames of every k-th step (default: all)")
     return p
 
 
@@ -140,7 +141,8 @@ def _verify(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return _fail(str(exc))
     rlds = [p.parent for p in sorted((export / "rlds").glob("*/*/dataset_info.json"))]
-    result = verify_export(export, targets, rlds_dir=rlds[0] if rlds else None, max_episodes=args.max_episodes)
+    result = verify_export(export, targets, rlds_dir=rlds[0] if rlds else None, max_episodes=args.max_episodes,
+                           frame_stride=args.frame_stride)  # fmt: skip
     for r in result["targets"]:
         status = "ok  " if r["passed"] else "FAIL"
         print(f"{status} {r['target']:18s} {r['loader']:5s} {r['episodes']:4d} episodes {r['steps']:6d} steps")

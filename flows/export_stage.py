@@ -258,7 +258,8 @@ def verify(
     targets = [load_target(p) for p in paths.values()]
     target_files = {name: _sha256(p) for name, p in paths.items()}
     inputs = {"episodes": sorted(hdf5_keys), "rlds": rlds_cached_key, "targets": target_files}
-    key = stage_key(Stage.VERIFY.value, VERIFY_VERSION, ctx.cfg.slice("export.verify_max_episodes"), inputs)
+    settings = ctx.cfg.slice("export.verify_max_episodes", "export.verify_frame_stride")
+    key = stage_key(Stage.VERIFY.value, VERIFY_VERSION, settings, inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         from tasks.verify import verify_export
@@ -269,6 +270,7 @@ def verify(
             targets,
             rlds_dir=rlds_dir if rlds_dir.is_dir() else None,
             max_episodes=ctx.cfg.export.verify_max_episodes,
+            frame_stride=ctx.cfg.export.verify_frame_stride,
         )
         result = json.loads(json.dumps(result).replace(str(staging), "<export>"))
         write_json_atomic(d / "verify.json", result)

@@ -26,6 +26,28 @@ TORCH_MISSING = "torch not installed: pip install -e '.[verify]' (torch==2.13.0)
 SEED = 0  # the tiny policies' weights; fixed so a result never depends on the run
 # Batch keys that are not model inputs (a target's cameras and proprio keys never start with "_").
 MASK, INSTRUCTION, EPISODE, STEP = "_mask", "_instruction", "_episode", "_step"
+#: (B,) bool: the steps whose camera frames the loader decoded and resized (the others carry zeros).
+FRAMES = "_frames"
+#: Every k-th step of an episode (and its last) goes through the image path and the forward pass.
+FRAME_STRIDE = 4
+
+
+def frame_steps(steps: int, stride: int) -> np.ndarray:
+    """(steps,) bool: the steps whose frames are decoded: every ``stride``-th from the first, and the last.
+
+    Every step's vectors, mask and language are checked; decoding, resizing and the forward pass
+    cost nearly all of a loader's time, and one step in ``stride`` of every episode still reads
+    frames from every episode file, split and shard.
+    """
+    picked = np.arange(steps) % max(stride, 1) == 0
+    if steps:
+        picked[-1] = True
+    return picked
+
+
+def rows(batch: Mapping[str, Any], which: np.ndarray) -> dict[str, Any]:
+    """The sub-batch of the rows ``which`` (a (B,) bool) of every key."""
+    return {k: np.asarray(v)[which] for k, v in batch.items()}
 
 
 @dataclass(frozen=True)
@@ -108,6 +130,7 @@ class Tally:
     plan: Plan
     episodes: set[str] = field(default_factory=set)
     steps: int = 0
+    frame_steps: int = 0  # steps whose frames were decoded and checked
     masked_steps: Counter = field(default_factory=Counter)
     forward_steps: int = 0
     forward_masked_steps: int = 0  # steps with a masked modality that went through the forward pass
@@ -143,6 +166,7 @@ class Tally:
             "not_applicable": unavailable,
             "episodes": len(self.episodes),
             "steps": self.steps,
+            "frame_steps": self.frame_steps,
             "problems": problems,
             "masked_steps": {m: int(self.masked_steps[m]) for m in self.target.modalities},
             "absent_optional": list(self.plan.absent),
@@ -152,23 +176,36 @@ class Tally:
         }
 
 
+def _where(rows_: np.ndarray, flat: np.ndarray, test: Any) -> np.ndarray:
+    """(B,) bool: ``test(flat[row], axis=1)`` on the rows ``rows_`` only (False elsewhere); frames are big."""
+    out = np.zeros(rows_.shape[0], dtype=bool)
+    if rows_.any():
+        out[rows_] = test(flat[rows_], axis=1)
+    return out
+
+
 def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
     """Shape, dtype, finiteness, value ranges and zeros-where-masked of one batch of the target's inputs.
 
     Args:
         tally: the target's running findings (updated in place: it is the accumulator of this check).
         batch: numpy arrays: each camera (B, h, w, 3) uint8, each proprio and the action (B, d) float32,
-            ``_mask`` (B, M) bool over ``target.modalities``, ``_instruction``, ``_episode``, ``_step``.
+            ``_mask`` (B, M) bool over ``target.modalities``, ``_instruction``, ``_episode``, ``_step``,
+            and ``_frames`` (B,) bool, the steps whose frames were decoded (all when absent): the camera
+            checks apply to those rows only.
     """
     t = tally.target
     mask = np.asarray(batch[MASK], dtype=bool)  # (B, M)
     B = mask.shape[0]
+    framed = np.asarray(batch[FRAMES], dtype=bool) if FRAMES in batch else np.ones(B, dtype=bool)
     tally.steps += B
+    tally.frame_steps += int(framed.sum())
     tally.episodes.update(_text(e) for e in batch[EPISODE])
     recorded = {m: mask[:, j] for j, m in enumerate(t.modalities)}
     for m, rec in recorded.items():
         tally.masked_steps[m] += int((~rec).sum())
     everywhere = np.ones(B, dtype=bool)
+    cameras = {c.name for c in t.cameras}
     expected = {c.name: ((B, c.height, c.width, 3), np.uint8) for c in t.cameras}
     expected |= {p.key: ((B, p.dim), np.float32) for p in t.proprio}
     expected[t.action.key] = ((B, t.action.dim), np.float32)
@@ -183,19 +220,21 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
         flat = x.reshape(B, -1)
         if np.issubdtype(x.dtype, np.floating) and key not in nan_allowed:
             tally.issue(key, "has NaN/inf values", ~np.isfinite(flat).all(axis=1), batch)
-        rec = recorded.get(key, everywhere)
-        tally.issue(key, "is masked out (mask False) but not zeros", ~rec & flat.astype(bool).any(axis=1), batch)
+        rec, checked = recorded.get(key, everywhere), framed if key in cameras else everywhere
+        tally.issue(key, "is masked out (mask False) but not zeros", _where(checked & ~rec, flat, np.any), batch)
     for r in t.ranges:
         if r.key not in usable:
             continue
         x = np.asarray(batch[r.key]).reshape(B, -1)
         v = x if r.index is None else x[:, r.index : r.index + 1]
-        rec = recorded.get(r.key, everywhere)
+        rec = recorded.get(r.key, everywhere) & (framed if r.key in cameras else everywhere)
         part = "" if r.index is None else f"[{r.index}]"
         if r.min is not None:
-            tally.issue(f"{r.key}{part}", f"has values below {r.min}", rec & (v < r.min).any(axis=1), batch)
+            below = _where(rec, v, lambda a, axis, lo=r.min: (a < lo).any(axis=axis))
+            tally.issue(f"{r.key}{part}", f"has values below {r.min}", below, batch)
         if r.max is not None:
-            tally.issue(f"{r.key}{part}", f"has values above {r.max}", rec & (v > r.max).any(axis=1), batch)
+            above = _where(rec, v, lambda a, axis, hi=r.max: (a > hi).any(axis=axis))
+            tally.issue(f"{r.key}{part}", f"has values above {r.max}", above, batch)
         if r.quat_norm is not None:
             s, tol = r.quat_norm.start, r.quat_norm.tol
             norm = np.linalg.norm(x[:, s : s + 4].astype(np.float64), axis=1)
@@ -257,11 +296,11 @@ def verify_hdf5(export_dir: Path, targets: Sequence[Target], *, max_episodes: in
     return impl.verify_hdf5(Path(export_dir), targets, max_episodes=max_episodes, **kw)
 
 
-def _verify_loader(job: tuple[str, str], targets: list[Target], max_episodes: int) -> list[dict]:
+def _verify_loader(job: tuple[str, str], targets: list[Target], max_episodes: int, frame_stride: int) -> list[dict]:
     """One loader's per-target results (runs in a worker process)."""
     loader, where = job
     fn = verify_rlds if loader == "rlds" else verify_hdf5
-    return fn(Path(where), targets, max_episodes=max_episodes)["targets"]
+    return fn(Path(where), targets, max_episodes=max_episodes, frame_stride=frame_stride)["targets"]
 
 
 def verify_export(
@@ -271,6 +310,7 @@ def verify_export(
     rlds_dir: Path | None,
     max_episodes: int = 100,
     workers: int = 2,
+    frame_stride: int = FRAME_STRIDE,
 ) -> dict:
     """Both loaders for every target: ``{"passed": all, "targets": [rlds results..., hdf5 results...]}``.
 
@@ -281,6 +321,8 @@ def verify_export(
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
         workers: processes (the two loaders run side by side with 2; 1 runs both here).
+        frame_stride: frames are decoded on every ``frame_stride``-th step of an episode and its last
+            (1: every step); every step's vectors, mask and language are checked either way.
 
     Returns:
         The JSON-able combined result.
@@ -294,8 +336,8 @@ def verify_export(
     else:
         not_verified = [f"{t.name}: rlds (no rlds_dir given)" for t in targets if "rlds" in t.loaders]
     # one process per loader, both at once: each loader's memory (TF's, torch's) goes when it ends
-    results = [r for rs in bounded_map(_verify_loader, jobs, workers=workers, args=(list(targets), max_episodes))
-               for r in rs]  # fmt: skip
+    args = (list(targets), max_episodes, frame_stride)
+    results = [r for rs in bounded_map(_verify_loader, jobs, workers=workers, args=args) for r in rs]
     return {
         "passed": all(r["passed"] for r in results),
         "export_dir": str(export_dir),

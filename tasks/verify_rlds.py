@@ -21,6 +21,8 @@ import tensorflow_datasets as tfds
 from tasks.targets import Loader, Target
 from tasks.verify import (
     EPISODE,
+    FRAME_STRIDE,
+    FRAMES,
     INSTRUCTION,
     MASK,
     SEED,
@@ -31,6 +33,7 @@ from tasks.verify import (
     check_batch,
     check_forward,
     plan_target,
+    rows,
     skipped,
 )
 from tasks.vocab import Split
@@ -73,16 +76,26 @@ def resize_uint8(image: tf.Tensor, height: int, width: int) -> tf.Tensor:
 
 
 def _step_inputs(t: Target, plan: Plan, has_language: bool):
-    """A ``tf.data`` map function: one RLDS step -> the target's inputs (keys as :func:`check_batch` wants)."""
+    """A ``tf.data`` map function: one RLDS step -> the target's inputs (keys as :func:`check_batch` wants).
 
-    def fn(index: tf.Tensor, step: dict[str, Any], episode_id: tf.Tensor) -> dict[str, tf.Tensor]:
+    The step's frames arrive PNG-encoded (decoding skipped in ``as_dataset``); they are decoded and
+    resized only where ``framed`` is true, zeros elsewhere.
+    """
+
+    def fn(index: tf.Tensor, step: dict[str, Any], episode_id: tf.Tensor, framed: tf.Tensor) -> dict[str, tf.Tensor]:
         obs = step["observation"]
         out: dict[str, tf.Tensor] = {}
         for cam in t.cameras:
+            zeros = tf.zeros((cam.height, cam.width, 3), tf.uint8)
             if cam.name in plan.absent:
-                out[cam.name] = tf.zeros((cam.height, cam.width, 3), tf.uint8)
+                out[cam.name] = zeros
             else:
-                out[cam.name] = resize_uint8(obs[cam.name], cam.height, cam.width)
+                png, h, w = obs[cam.name], cam.height, cam.width
+                out[cam.name] = tf.cond(
+                    framed,
+                    lambda png=png, h=h, w=w: resize_uint8(tf.io.decode_png(png, channels=3), h, w),
+                    lambda z=zeros: z,
+                )
         for p in t.proprio:
             out[p.key] = tf.cast(obs[p.key], tf.float32)
         out[t.action.key] = tf.cast(step[t.action.key], tf.float32)
@@ -98,25 +111,50 @@ def _step_inputs(t: Target, plan: Plan, has_language: bool):
         out[INSTRUCTION] = step["language_instruction"] if has_language else tf.constant("")
         out[EPISODE] = episode_id
         out[STEP] = index
+        out[FRAMES] = framed
         return out
 
     return fn
 
 
+def _skip_frames(builder: tfds.core.DatasetBuilder) -> dict[str, Any]:
+    """``as_dataset`` decoders that leave every image and encoded tensor of a step undecoded."""
+    obs = builder.info.features["steps"].feature["observation"]
+    skip = {
+        k: tfds.decode.SkipDecoding()
+        for k in obs.keys()
+        if isinstance(obs[k], tfds.features.Image) or getattr(obs[k], "_encoded_to_bytes", False)  # depth: zlib
+    }
+    return {"steps": {"observation": skip}}
+
+
 def shared_pipeline(
-    builder: tfds.core.DatasetBuilder, split: str, inputs: dict[str, Any], *, take: int, batch: int
+    builder: tfds.core.DatasetBuilder,
+    split: str,
+    inputs: dict[str, Any],
+    *,
+    take: int,
+    batch: int,
+    frame_stride: int = FRAME_STRIDE,
 ) -> tf.data.Dataset:
     """The split's first ``take`` episodes flattened to steps, each step as every target's inputs.
 
-    Elements are ``{target name: its inputs}``: a step's frames are decoded once for all targets.
+    Elements are ``{target name: its inputs}``: a step's frames are decoded once for all targets,
+    on the steps :func:`tasks.verify.frame_steps` picks (every ``frame_stride``-th and the last).
     ``inputs`` maps target names to :func:`_step_inputs` functions.
     """
-    episodes = builder.as_dataset(split=split, shuffle_files=False).take(take)
+    episodes = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder)).take(take)
+    stride = tf.constant(max(frame_stride, 1), tf.int64)
 
     def steps(episode: dict[str, Any]) -> tf.data.Dataset:
         meta = episode.get("episode_metadata", {})
         eid = meta["episode_id"] if "episode_id" in meta else tf.constant(split)
-        return episode["steps"].enumerate().map(lambda i, s: {n: fn(i, s, eid) for n, fn in inputs.items()})
+
+        def one(i: tf.Tensor, s: dict[str, Any]) -> dict[str, Any]:
+            framed = tf.logical_or(tf.equal(i % stride, 0), tf.cast(s["is_last"], tf.bool))
+            return {n: fn(i, s, eid, framed) for n, fn in inputs.items()}
+
+        return episode["steps"].enumerate().map(one)
 
     return episodes.flat_map(steps).batch(batch).prefetch(2)
 
@@ -186,8 +224,9 @@ def verify_rlds(
     targets: Sequence[Target],
     *,
     max_episodes: int = 100,
-    batch_size: int = 16,
+    batch_size: int = 64,
     mask_names: Sequence[str] | None = None,
+    frame_stride: int = FRAME_STRIDE,
 ) -> dict[str, Any]:
     """Read the RLDS dataset as each target's loader would and check every step it yields.
 
@@ -197,6 +236,7 @@ def verify_rlds(
         max_episodes: episodes read per target, over the splits in train, val, test order.
         batch_size: steps per tf.data batch.
         mask_names: the modality mask's names, when the dataset's ``modality_mask`` doc does not list them.
+        frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step).
 
     Returns:
         ``{"loader": "rlds", "passed", "dataset_dir", "splits", "targets": [per-target result]}``.
@@ -232,10 +272,13 @@ def verify_rlds(
             if left <= 0:
                 break
             before = len(lead.episodes)
-            for batch in shared_pipeline(builder, split, inputs, take=left, batch=batch_size).as_numpy_iterator():
+            pipeline = shared_pipeline(builder, split, inputs, take=left, batch=batch_size, frame_stride=frame_stride)
+            for batch in pipeline.as_numpy_iterator():
                 for t, _, tally in active:
                     check_batch(tally, batch[t.name])
-                    check_forward(tally, policies[t.name](batch[t.name]), batch[t.name])
+                    framed = rows(batch[t.name], batch[t.name][FRAMES])
+                    if len(framed[FRAMES]):
+                        check_forward(tally, policies[t.name](framed), framed)
             per_split[split] = len(lead.episodes) - before
     for t, _, tally in active:
         by_name[t.name] = tally.result(splits=per_split)

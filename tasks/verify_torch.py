@@ -27,6 +27,8 @@ from torch.utils.data import DataLoader, Dataset
 from tasks.targets import ACTION_HDF5_PATHS, STATE_KEY, Loader, Target
 from tasks.verify import (
     EPISODE,
+    FRAME_STRIDE,
+    FRAMES,
     INSTRUCTION,
     MASK,
     SEED,
@@ -36,7 +38,9 @@ from tasks.verify import (
     Tally,
     check_batch,
     check_forward,
+    frame_steps,
     plan_target,
+    rows,
     skipped,
 )
 from tasks.vocab import Split
@@ -75,6 +79,7 @@ class Episode:
     steps: int
     mask: tuple[bool, ...]  # over the target's modalities
     instruction: str
+    frames: tuple[bool, ...] = ()  # per step: its frames are read (all when empty)
 
 
 def resize_image(image: np.ndarray, height: int, width: int) -> torch.Tensor:
@@ -86,25 +91,45 @@ def resize_image(image: np.ndarray, height: int, width: int) -> torch.Tensor:
     return y[0].round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).contiguous()
 
 
-def step_inputs(t: Target, plan: Plan, ep: Episode, f: h5py.File, s: int, read: dict[str, np.ndarray]) -> dict:
-    """Step ``s`` of an open episode file as one target's inputs; ``read`` shares arrays between targets."""
+def step_inputs(
+    t: Target,
+    plan: Plan,
+    ep: Episode,
+    f: h5py.File,
+    s: int,
+    read: dict[str, np.ndarray],
+    vectors: dict[str, np.ndarray] | None = None,
+) -> dict:
+    """Step ``s`` of an open episode file as one target's inputs.
 
-    def get(path: str) -> np.ndarray:
+    ``read`` shares the step's frames between targets; ``vectors`` holds whole (T, d) vector arrays of
+    the episode, read once (a per-step h5py read costs more than the row). Frames are read and resized
+    only on the steps ``ep.frames`` picks, zeros elsewhere.
+    """
+    vectors = {} if vectors is None else vectors
+
+    def frame(path: str) -> np.ndarray:
         if path not in read:
             read[path] = f[path][s]
         return read[path]
 
+    def vector(path: str) -> np.ndarray:
+        if path not in vectors:
+            vectors[path] = f[path][()]
+        return vectors[path][s]
+
+    framed = not ep.frames or ep.frames[s]
     out: dict[str, Any] = {}
     for cam in t.cameras:
-        if cam.name in plan.absent:
+        if cam.name in plan.absent or not framed:
             out[cam.name] = torch.zeros((cam.height, cam.width, 3), dtype=torch.uint8)
         else:
-            out[cam.name] = resize_image(get(f"observations/{cam.name}"), cam.height, cam.width)
+            out[cam.name] = resize_image(frame(f"observations/{cam.name}"), cam.height, cam.width)
     for p in t.proprio:
-        out[p.key] = torch.from_numpy(np.asarray(get(f"observations/{p.key}"), dtype=np.float32))
-    out[t.action.key] = torch.from_numpy(np.asarray(get(ACTION_HDF5_PATHS[t.action.key]), np.float32))
+        out[p.key] = torch.from_numpy(np.asarray(vector(f"observations/{p.key}"), dtype=np.float32))
+    out[t.action.key] = torch.from_numpy(np.asarray(vector(ACTION_HDF5_PATHS[t.action.key]), np.float32))
     out[MASK] = torch.tensor(ep.mask, dtype=torch.bool)
-    out[INSTRUCTION], out[EPISODE], out[STEP] = ep.instruction, ep.path.stem, s
+    out[INSTRUCTION], out[EPISODE], out[STEP], out[FRAMES] = ep.instruction, ep.path.stem, s, framed
     return out
 
 
@@ -115,6 +140,7 @@ class ExportSteps(Dataset):
         self.episodes, self.t, self.plan = list(episodes), t, plan
         self.index = [(e, s) for e, ep in enumerate(self.episodes) for s in range(ep.steps)]
         self._handles: dict[int, h5py.File] = {}
+        self._vectors: tuple[int, dict[str, np.ndarray]] = (-1, {})  # one episode's vector arrays
         self._pid = os.getpid()
 
     def __len__(self) -> int:
@@ -122,14 +148,19 @@ class ExportSteps(Dataset):
 
     def _file(self, e: int) -> h5py.File:
         if self._pid != os.getpid():  # a forked worker: never use the parent's handles
-            self._handles, self._pid = {}, os.getpid()
+            self._handles, self._vectors, self._pid = {}, (-1, {}), os.getpid()
         if e not in self._handles:
             self._handles[e] = h5py.File(self.episodes[e].path, "r")
         return self._handles[e]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {})
+        return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {}, self._episode_vectors(e))
+
+    def _episode_vectors(self, e: int) -> dict[str, np.ndarray]:
+        if self._vectors[0] != e:
+            self._vectors = (e, {})
+        return self._vectors[1]
 
     def close(self) -> None:
         """Close this process's handles."""
@@ -138,7 +169,7 @@ class ExportSteps(Dataset):
         self._handles = {}
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_handles": {}}  # a spawned worker opens its own
+        return {**self.__dict__, "_handles": {}, "_vectors": (-1, {})}  # a spawned worker opens its own
 
 
 class SharedSteps(ExportSteps):
@@ -153,12 +184,16 @@ class SharedSteps(ExportSteps):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        f, read = self._file(e), {}
-        return {t.name: step_inputs(t, plan, eps[e], f, s, read) for t, plan, eps in self.members}
+        f, read, vectors = self._file(e), {}, self._episode_vectors(e)
+        return {t.name: step_inputs(t, plan, eps[e], f, s, read, vectors) for t, plan, eps in self.members}
 
 
-def scan_episodes(files: Sequence[Path], t: Target, plan: Plan) -> tuple[list[Episode], list[str]]:
+def scan_episodes(
+    files: Sequence[Path], t: Target, plan: Plan, frame_stride: int = FRAME_STRIDE
+) -> tuple[list[Episode], list[str]]:
     """Step count, the target's mask bits and the instruction of each file; files that cannot be read are problems.
+
+    Each episode's frames are read on the steps :func:`tasks.verify.frame_steps` picks.
 
     A file is left out (with a problem naming it and the key) when it lacks a key the target reads or a key's
     row count is not the file's step count.
@@ -180,7 +215,8 @@ def scan_episodes(files: Sequence[Path], t: Target, plan: Plan) -> tuple[list[Ep
             mask = tuple(
                 False if m in plan.absent else bool(full[names.index(m)]) if m in names else True for m in t.modalities
             )
-            episodes.append(Episode(path, steps, mask, _text(f.attrs.get("language_instruction", ""))))
+            picked = tuple(bool(b) for b in frame_steps(steps, frame_stride))
+            episodes.append(Episode(path, steps, mask, _text(f.attrs.get("language_instruction", "")), picked))
     return episodes, problems
 
 
@@ -228,6 +264,15 @@ class TinyPolicy(nn.Module):
         return self.head(torch.cat(feats, dim=1))
 
 
+def _select(batch: dict[str, Any], picked: np.ndarray) -> dict[str, Any]:
+    """The rows ``picked`` of a collated batch (tensors indexed, lists of strings filtered)."""
+    which = torch.from_numpy(picked)
+    return {
+        k: v[which] if isinstance(v, torch.Tensor) else [x for x, p in zip(v, picked, strict=True) if p]
+        for k, v in batch.items()
+    }
+
+
 def _numpy(batch: dict[str, Any]) -> dict[str, Any]:
     return {k: v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=object) for k, v in batch.items()}
 
@@ -237,8 +282,9 @@ def verify_hdf5(
     targets: Sequence[Target],
     *,
     max_episodes: int = 100,
-    batch_size: int = 8,
+    batch_size: int = 32,
     num_workers: int = 0,
+    frame_stride: int = FRAME_STRIDE,
 ) -> dict[str, Any]:
     """Read the HDF5 export through a torch DataLoader per target and check every step it yields.
 
@@ -248,6 +294,7 @@ def verify_hdf5(
         max_episodes: episodes read per target, over the splits in train, val, test order.
         batch_size: steps per batch.
         num_workers: DataLoader worker processes (0: in this process, the cheap default).
+        frame_stride: frames are read on every ``frame_stride``-th step and the last (1: every step).
 
     Returns:
         ``{"loader": "hdf5", "passed", "export_dir", "splits", "targets": [per-target result]}``.
@@ -266,7 +313,7 @@ def verify_hdf5(
             done[t.name] = Tally(t, "hdf5", plan).result()
             continue
         plan = plan_target(t, hdf5_schema(files[0][1]))
-        episodes, problems = ([], []) if plan.problems else scan_episodes([p for _, p in chosen], t, plan)
+        episodes, problems = ([], []) if plan.problems else scan_episodes([p for _, p in chosen], t, plan, frame_stride)
         tallies[t.name] = Tally(t, "hdf5", replace(plan, problems=plan.problems + tuple(problems)))
         if episodes:
             active.append((t, plan, episodes))
@@ -284,7 +331,10 @@ def verify_hdf5(
                     for t, _, _ in members:
                         arrays = _numpy(batch[t.name])
                         check_batch(tallies[t.name], arrays)
-                        check_forward(tallies[t.name], policies[t.name](batch[t.name]).numpy(), arrays)
+                        picked = arrays[FRAMES]
+                        if picked.any():
+                            sub = _select(batch[t.name], picked)
+                            check_forward(tallies[t.name], policies[t.name](sub).numpy(), rows(arrays, picked))
         finally:
             data.close()
     split_of = {p.stem: s for s, p in chosen}

@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from tasks.config import ConfigError  # noqa: E402
 from tasks.rlds.builder import write_rlds  # noqa: E402
 from tasks.targets import load_targets  # noqa: E402
-from tasks.verify import TORCH_MISSING, verify_export, verify_hdf5, verify_rlds  # noqa: E402
+from tasks.verify import TORCH_MISSING, frame_steps, verify_export, verify_hdf5, verify_rlds  # noqa: E402
 
 try:
     from tasks.rlds.spec import spec_from_export  # noqa: E402
@@ -50,6 +50,8 @@ EPISODES = {
 }
 STEPS = sum(T for _, T, _ in EPISODES.values())  # 18
 NO_WRIST_STEPS = sum(T for _, T, w in EPISODES.values() if not w)  # 10
+# the steps whose frames the loaders decode at the default stride 4: ep_a 0, 4; ep_b 0, 4, 5; ep_c 0, 2; ep_d 0, 3
+FRAMED, NO_WRIST_FRAMED = 9, 5
 
 
 def _episode(eid: str, T: int, has_wrist: bool, seed: int) -> dict[str, Any]:
@@ -181,9 +183,29 @@ def test_masked_steps_counted_and_forward_finite(results, loader):
     }
     assert by["rt2"]["masked_steps"] == {"rgb_primary": 0}
     for name in ("octo", "diffusion_policy"):
-        assert by[name]["forward"] == {"steps": STEPS, "masked_steps": NO_WRIST_STEPS}
-    assert by["openvla"]["forward"] == {"steps": STEPS, "masked_steps": 0}
+        assert by[name]["forward"] == {"steps": FRAMED, "masked_steps": NO_WRIST_FRAMED}
+    assert by["openvla"]["forward"] == {"steps": FRAMED, "masked_steps": 0}
+    assert {r["frame_steps"] for r in by.values()} == {FRAMED}
     assert by["octo"]["absent_optional"] == []
+
+
+def test_frame_steps_every_kth_and_the_last():
+    assert frame_steps(5, 4).tolist() == [True, False, False, False, True]
+    assert frame_steps(8, 4).tolist() == [True, False, False, False, True, False, False, True]
+    assert frame_steps(3, 1).tolist() == [True, True, True]
+    assert frame_steps(1, 4).tolist() == [True] and frame_steps(0, 4).tolist() == []
+
+
+@pytest.mark.parametrize("loader", ["rlds", "hdf5"])
+def test_frame_stride_one_decodes_every_step(export, rlds_dir, targets, loader):
+    res = (
+        verify_rlds(rlds_dir, targets, frame_stride=1)
+        if loader == "rlds"
+        else verify_hdf5(export, targets, frame_stride=1)
+    )
+    by = _by(res, loader)
+    assert by["octo"]["forward"] == {"steps": STEPS, "masked_steps": NO_WRIST_STEPS}
+    assert {r["frame_steps"] for r in by.values()} == {STEPS}
 
 
 def test_resize_tf_and_torch_agree_and_keep_native_size():
@@ -249,7 +271,14 @@ def test_nan_and_bad_values_in_hdf5_fail_naming_the_key(export, targets, tmp_pat
     with h5py.File(bad / "hdf5/train/ep_c.h5", "r+") as f:
         f["observations/gripper_width"][1] = 0.5
         f["observations/state"][0, 3:] *= 2.0
-    by = _by(verify_hdf5(bad, targets), "hdf5")
+    sampled = _by(verify_hdf5(bad, targets), "hdf5")  # ep_a step 2 is not a framed step at stride 4
+    assert (
+        "diffusion_policy: 'joint_positions' has NaN/inf values in 1 step(s), first at episode ep_a step 2"
+        in (sampled["diffusion_policy"]["problems"])
+    )  # vectors are checked on every step
+    assert not any("forward" in p for p in sampled["diffusion_policy"]["problems"])
+    assert sampled["diffusion_policy"]["forward"]["steps"] == FRAMED
+    by = _by(verify_hdf5(bad, targets, frame_stride=1), "hdf5")
     assert by["rt2"]["passed"] and by["openvla"]["passed"]  # they read none of the damaged keys
     assert sorted(by["octo"]["problems"]) == [
         "octo: 'rgb_wrist' is masked out (mask False) but not zeros in 1 step(s), first at episode ep_b step 0",
@@ -271,7 +300,11 @@ def test_nan_in_rlds_fails_naming_the_key(tmp_path, targets):
     d["obs"]["joint_positions"][1, 0] = np.nan
     _write(tmp_path / "export/hdf5/train/ep_nan.h5", d)
     ds_dir = _rlds(tmp_path / "export", tmp_path / "tfds", "verify_nan")
-    by = _by(verify_rlds(ds_dir, targets), "rlds")
+    sampled = _by(verify_rlds(ds_dir, targets), "rlds")  # frames at steps 0 and 2: step 1's vectors still checked
+    assert sampled["diffusion_policy"]["problems"] == [
+        "diffusion_policy: 'joint_positions' has NaN/inf values in 1 step(s), first at episode ep_nan step 1",
+    ]
+    by = _by(verify_rlds(ds_dir, targets, frame_stride=1), "rlds")
     assert [n for n, r in by.items() if r["passed"]] == ["rt2", "octo", "openvla"]
     assert by["diffusion_policy"]["problems"] == [
         "diffusion_policy: 'joint_positions' has NaN/inf values in 1 step(s), first at episode ep_nan step 1",
@@ -313,7 +346,7 @@ def test_export_without_wrist_camera(tmp_path, targets):
     by = _by(verify_hdf5(tmp_path, targets), "hdf5")
     assert by["octo"]["passed"] and by["octo"]["absent_optional"] == ["rgb_wrist"]
     assert by["octo"]["masked_steps"] == {"rgb_primary": 0, "rgb_wrist": 4}
-    assert by["octo"]["forward"] == {"steps": 4, "masked_steps": 4}
+    assert by["octo"]["forward"] == {"steps": 2, "masked_steps": 2}  # steps 0 and 3 framed
     assert by["diffusion_policy"]["passed"] and not by["diffusion_policy"]["applicable"]
     assert by["diffusion_policy"]["not_applicable"] == [
         "diffusion_policy: the export carries 1 of its cameras ['rgb_primary', 'rgb_wrist'], "
