@@ -20,7 +20,9 @@ reads (and so what re-runs it) is written down once, in its ``stage_key`` call:
 
 from __future__ import annotations
 
+import functools
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
@@ -42,13 +44,18 @@ from tasks import validate as validate_mod
 from tasks.annotations import captions_path, narrations_path, read_captions, read_narrations
 from tasks.calibration import CalibrationError, CalibrationFile, resolve_urdf
 from tasks.config import ConfigError
+from tasks.episode import RawEpisode
 from tasks.processed_io import depth_completion, read_aligned, read_groups, write_aligned, write_groups, write_processed
-from tasks.raw_format import RawEpisodeError, read_raw_episode, write_raw_episode
+from tasks.raw_format import RawEpisodeError, read_raw_episode
 from tasks.task_catalogue import load_catalogue, task_modalities_check
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
 
 Record = dict[str, Any]
-INGEST_VERSION = 1
+#: What one chain of stages shares in memory (the decoded raw episode, the aligned arrays): never cached.
+Memo = dict[str, Any]
+#: The per-episode stages in order (by name: looked up on this module when run).
+STAGES = ("ingest", "validate", "align", "kinematics", "consistency", "language", "process")
+INGEST_VERSION = 2
 PROCESS_VERSION = 4
 
 
@@ -88,10 +95,36 @@ def _key_of(rec: Record, stage: Stage) -> str:
 # --- ingest -----------------------------------------------------------------------------------
 
 
-def ingest(rec: Record, ctx: BuildContext) -> Record:
-    """Read and decode the raw file into the cache's normalised form (RGB, raw encoding)."""
+def _decoded(ep: RawEpisode) -> RawEpisode:
+    """The raw episode as later stages see it: frames decoded (by the reader) to RGB, so marked raw."""
+    plain = {"encoding": Encoding.RAW.value, "color_order": ColorOrder.RGB.value}
+    obs = {n: replace(s, attrs={**s.attrs, **plain}) if s.data.ndim == 4 else s for n, s in ep.observations.items()}
+    return replace(ep, observations=obs)
+
+
+def _raw(rec: Record, ctx: BuildContext, memo: Memo) -> RawEpisode:
+    """The decoded raw episode: read once per chain (ingest's cache entry holds no copy of it)."""
+    if "raw" not in memo:
+        memo["raw"] = _decoded(read_raw_episode(ctx.raw_root / rec["file"]))
+    return memo["raw"]
+
+
+def _aligned(rec: Record, memo: Memo) -> tuple[Any, dict[str, dict[str, Any]]]:
+    """The aligned episode as written to the align stage's cache (read once per chain)."""
+    if "aligned" not in memo:
+        memo["aligned"] = read_aligned(Path(rec["paths"]["aligned"]))
+    return memo["aligned"]
+
+
+def ingest(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
+    """Fingerprint the raw file and read it: its id, metadata and instruction, or why it cannot be read.
+
+    The decoded episode stays in ``memo`` for the stages after it; the cache keeps only the record
+    (raw is always there to re-read, and a copy of every frame cost more than the read).
+    """
     if _rejected(rec):
         return rec
+    memo = {} if memo is None else memo
     t0 = time.perf_counter()
     path = ctx.raw_root / rec["file"]
     try:
@@ -100,24 +133,20 @@ def ingest(rec: Record, ctx: BuildContext) -> Record:
         return reject(rec, Check.READABLE, f"{path}: cannot read ({exc.strerror})")
     key = stage_key(Stage.INGEST.value, INGEST_VERSION, {}, {"raw_sha256": sha})
 
-    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+    def compute(_: Path) -> tuple[dict[str, str], dict[str, Any]]:
         try:
-            ep = read_raw_episode(path)
+            ep = _raw(rec, ctx, memo)
         except RawEpisodeError as exc:
             return {}, {"error": {"check": exc.check.value, "detail": "; ".join(exc.problems)}}
-        plain = {"encoding": Encoding.RAW.value, "color_order": ColorOrder.RGB.value}  # decoded once, here
-        obs = {n: replace(s, attrs={**s.attrs, **plain}) if s.data.ndim == 4 else s for n, s in ep.observations.items()}
-        write_raw_episode(d / f"{ep.episode_id}.h5", replace(ep, observations=obs), compression="lzf")
         info = {"episode_id": ep.episode_id, "metadata": ep.metadata, "language_instruction": ep.language_instruction}
-        return {"episode": f"{ep.episode_id}.h5"}, info
+        return {}, info
 
     record, cached = run_cached(ctx.cache, Stage.INGEST.value, key, compute)
     rec = _timed(rec, Stage.INGEST, key, cached, t0)
     info = record["info"]
     if "error" in info:
         return reject(rec, Check(info["error"]["check"]), info["error"]["detail"])
-    ingested = ctx.cache.dir(Stage.INGEST.value, key) / record["outputs"]["episode"]
-    return {**rec, **info, "paths": {"ingested": str(ingested)}}
+    return {**rec, **info, "paths": {}}
 
 
 # --- calibration ------------------------------------------------------------------------------
@@ -149,7 +178,7 @@ def _calib_slice(rec: Record, ctx: BuildContext) -> dict[str, Any]:
 # --- validate ---------------------------------------------------------------------------------
 
 
-def validate(rec: Record, ctx: BuildContext) -> Record:
+def validate(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """Hard checks on the ingested episode; decides rejected vs not."""
     if _rejected(rec):
         return rec
@@ -169,7 +198,7 @@ def validate(rec: Record, ctx: BuildContext) -> Record:
     key = stage_key(Stage.VALIDATE.value, validate_mod.STAGE_VERSION, ctx.cfg.slice("validation"), inputs)
 
     def compute(_: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        raw = read_raw_episode(Path(rec["paths"]["ingested"]))
+        raw = _raw(rec, ctx, {} if memo is None else memo)
         result = validate_mod.validate(
             raw, ctx.spec, ctx.cfg.validation, cal["clock_offsets"], ft_range=cal["ft_range"]
         )
@@ -201,7 +230,7 @@ def validate(rec: Record, ctx: BuildContext) -> Record:
 # --- align ------------------------------------------------------------------------------------
 
 
-def align(rec: Record, ctx: BuildContext) -> Record:
+def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """Resample every stream to the control timeline (cache: ``aligned.h5``)."""
     if _rejected(rec):
         return rec
@@ -217,7 +246,7 @@ def align(rec: Record, ctx: BuildContext) -> Record:
     key = stage_key(Stage.ALIGN.value, align_mod.STAGE_VERSION, ctx.cfg.slice("alignment"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        raw = read_raw_episode(Path(rec["paths"]["ingested"]))
+        raw = _raw(rec, ctx, {} if memo is None else memo)
         try:
             aligned = align_mod.align(
                 raw,
@@ -245,7 +274,7 @@ def align(rec: Record, ctx: BuildContext) -> Record:
 # --- kinematics -------------------------------------------------------------------------------
 
 
-def kinematics(rec: Record, ctx: BuildContext) -> Record:
+def kinematics(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """FK of the aligned joints: EE state, 7-D delta EE action, joint-space action."""
     if _rejected(rec):
         return rec
@@ -266,7 +295,7 @@ def kinematics(rec: Record, ctx: BuildContext) -> Record:
     key = stage_key(Stage.KINEMATICS.value, derive_mod.STAGE_VERSION, ctx.cfg.slice("kinematics", "features"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        aligned, attrs = read_aligned(Path(rec["paths"]["aligned"]))
+        aligned, attrs = _aligned(rec, {} if memo is None else memo)
         names = attrs.get("joint_positions", {}).get("names")
         try:
             robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
@@ -297,7 +326,7 @@ def kinematics(rec: Record, ctx: BuildContext) -> Record:
 # --- consistency ------------------------------------------------------------------------------
 
 
-def consistency(rec: Record, ctx: BuildContext) -> Record:
+def consistency(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """Cross-modal checks; a failure flags the episode for review (a preview PNG per failed camera)."""
     if _rejected(rec):
         return rec
@@ -313,7 +342,7 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
     key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        aligned, attrs = read_aligned(Path(rec["paths"]["aligned"]))
+        aligned, attrs = _aligned(rec, {} if memo is None else memo)
         names = attrs.get("joint_positions", {}).get("names")
         urdf = resolve_urdf(ctx.calib_root, ctx.conf_root, calib.robot.urdf)
         robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
@@ -355,11 +384,18 @@ def consistency(rec: Record, ctx: BuildContext) -> Record:
 # --- language ---------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=16)
+def _parsed(load: Callable[..., Any], path: Path, sha256: str, *args: Any) -> Any:
+    """``load(path, *args)`` once per process and file content (the sha256 is the cache's key)."""
+    del sha256
+    return load(path, *args)
+
+
 def _annotation_sha(path: Path, ctx: BuildContext) -> str | None:
     return file_sha256(path, ctx.cache.root / "fingerprints") if path.is_file() else None
 
 
-def language(rec: Record, ctx: BuildContext) -> Record:
+def language(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """Tier 2 narrations and Tier 3 captions onto the timeline; no annotation file is no language, not an error."""
     if _rejected(rec):
         return rec
@@ -389,13 +425,13 @@ def language(rec: Record, ctx: BuildContext) -> Record:
             str(rec["metadata"]["recorded_at"]),
             read_narrations(nar_path),
             read_captions(cap_path),
-            language_mod.load_settings(settings_path),
+            _parsed(language_mod.load_settings, settings_path, inputs["settings"]),
             grasp_close_ns=features.get("grasp_close_ns"),
             grasp_open_ns=features.get("grasp_open_ns"),
         )
         with h5py.File(d / "language.h5", "w") as f:
             write_groups(f, {"language": arrays})
-        catalogue = load_catalogue(catalogue_path, ctx.spec.names)
+        catalogue = _parsed(load_catalogue, catalogue_path, inputs["catalogue"], ctx.spec.names)
         check = instructions_mod.instruction_result(catalogue, rec["language_instruction"], meta)
         summary = {**summary, "instruction": check, "task_modalities": None}
         if meta.get("task_id") in catalogue.ids:
@@ -440,7 +476,7 @@ def metadata_with_template(rec: Record) -> dict[str, Any]:
     return meta
 
 
-def process(rec: Record, ctx: BuildContext) -> Record:
+def process(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """Assemble ``processed/<episode_id>.h5`` from the aligned arrays, FK and the records."""
     if _rejected(rec):
         return rec
@@ -453,10 +489,10 @@ def process(rec: Record, ctx: BuildContext) -> Record:
     eid = rec["episode_id"]
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        with h5py.File(rec["paths"]["aligned"], "r") as f:
-            present = set(f["streams"])
-            depth = [m.name for m in ctx.spec.of_kind(ModalityKind.DEPTH) if m.name in present]
-            extras = {n: {"completion": depth_completion(f["streams"][n]["data"][()])} for n in depth}
+        aligned, _ = _aligned(rec, {} if memo is None else memo)
+        present = {*aligned.observations, *aligned.actions}
+        depth = [m.name for m in ctx.spec.of_kind(ModalityKind.DEPTH) if m.name in present]
+        extras = {n: {"completion": depth_completion(aligned.observations[n].data)} for n in depth}
         write_processed(
             d / f"{eid}.h5",
             Path(rec["paths"]["aligned"]),

@@ -168,10 +168,16 @@ class ExportConfig(_Strict):
 class RunnerConfig(_Strict):
     """Where the flow's tasks run."""
 
-    # Only the local thread pool so far; Dask (prefect-dask, batches of episodes per task) comes
-    # with the operations issue, and a config naming it fails here rather than half-working.
-    kind: Literal["threads"] = Field("threads", description="task runner: threads (local thread pool)")
-    max_workers: int = Field(2, ge=1, description="thread pool size")
+    # Dask (prefect-dask) comes with the operations issue; a config naming it fails here rather than half-working.
+    kind: Literal["threads", "processes"] = Field(
+        "threads",
+        description="task runner: threads (Prefect's thread pool) or processes (its spawned process pool: "
+        "real parallelism, since h5py serialises threads on one lock)",
+    )
+    max_workers: int = Field(2, ge=1, description="task runs at once (threads or processes); also export workers")
+    episodes_per_task: int = Field(
+        1, ge=1, description="episodes one task run carries through every per-episode stage (batches for Dask)"
+    )
 
 
 class PipelineConfig(_Strict):

@@ -45,9 +45,9 @@ def frame_steps(steps: int, stride: int) -> np.ndarray:
     return picked
 
 
-def rows(batch: Mapping[str, Any], which: np.ndarray) -> dict[str, Any]:
-    """The sub-batch of the rows ``which`` (a (B,) bool) of every key."""
-    return {k: np.asarray(v)[which] for k, v in batch.items()}
+def rows(batch: Mapping[str, Any], which: np.ndarray, cameras: Sequence[str] = ()) -> dict[str, Any]:
+    """The sub-batch of the rows ``which`` (a (B,) bool) of every key but ``cameras`` (already those rows)."""
+    return {k: v if k in cameras else np.asarray(v)[which] for k, v in batch.items()}
 
 
 @dataclass(frozen=True)
@@ -189,10 +189,10 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
 
     Args:
         tally: the target's running findings (updated in place: it is the accumulator of this check).
-        batch: numpy arrays: each camera (B, h, w, 3) uint8, each proprio and the action (B, d) float32,
+        batch: numpy arrays: each camera (F, h, w, 3) uint8, each proprio and the action (B, d) float32,
             ``_mask`` (B, M) bool over ``target.modalities``, ``_instruction``, ``_episode``, ``_step``,
-            and ``_frames`` (B,) bool, the steps whose frames were decoded (all when absent): the camera
-            checks apply to those rows only.
+            and ``_frames`` (B,) bool, the steps whose frames were decoded (all when absent): each
+            camera holds those F rows only, (F, h, w, 3).
     """
     t = tally.target
     mask = np.asarray(batch[MASK], dtype=bool)  # (B, M)
@@ -206,40 +206,52 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
         tally.masked_steps[m] += int((~rec).sum())
     everywhere = np.ones(B, dtype=bool)
     cameras = {c.name for c in t.cameras}
-    expected = {c.name: ((B, c.height, c.width, 3), np.uint8) for c in t.cameras}
+    F = int(framed.sum())
+    expected = {c.name: ((F, c.height, c.width, 3), np.uint8) for c in t.cameras}
     expected |= {p.key: ((B, p.dim), np.float32) for p in t.proprio}
     expected[t.action.key] = ((B, t.action.dim), np.float32)
     usable, nan_allowed = set(), {r.key for r in t.ranges if not r.finite}
+
+    def spread(key: str, local: np.ndarray) -> np.ndarray:  # a camera's (F,) rows -> the batch's (B,)
+        if key not in cameras:
+            return local
+        out = np.zeros(B, dtype=bool)
+        out[framed] = local
+        return out
+
     for key, (shape, dtype) in expected.items():
         x = np.asarray(batch[key])
         if x.shape != shape or x.dtype != dtype:
             what = f"is {x.dtype} {x.shape[1:]} after the loader, expected {np.dtype(dtype)} {shape[1:]}"
-            tally.issue(key, what, everywhere, batch)
+            tally.issue(key, what, framed if key in cameras else everywhere, batch)
             continue
         usable.add(key)
-        flat = x.reshape(B, -1)
+        flat = x.reshape(x.shape[0], -1)
         if np.issubdtype(x.dtype, np.floating) and key not in nan_allowed:
-            tally.issue(key, "has NaN/inf values", ~np.isfinite(flat).all(axis=1), batch)
-        rec, checked = recorded.get(key, everywhere), framed if key in cameras else everywhere
-        tally.issue(key, "is masked out (mask False) but not zeros", _where(checked & ~rec, flat, np.any), batch)
+            tally.issue(key, "has NaN/inf values", spread(key, ~np.isfinite(flat).all(axis=1)), batch)
+        rec = recorded.get(key, everywhere)
+        rec = rec[framed] if key in cameras else rec
+        tally.issue(key, "is masked out (mask False) but not zeros", spread(key, _where(~rec, flat, np.any)), batch)
     for r in t.ranges:
         if r.key not in usable:
             continue
-        x = np.asarray(batch[r.key]).reshape(B, -1)
+        x = np.asarray(batch[r.key])
+        x = x.reshape(x.shape[0], -1)
         v = x if r.index is None else x[:, r.index : r.index + 1]
-        rec = recorded.get(r.key, everywhere) & (framed if r.key in cameras else everywhere)
+        rec = recorded.get(r.key, everywhere)
+        rec = rec[framed] if r.key in cameras else rec
         part = "" if r.index is None else f"[{r.index}]"
         if r.min is not None:
             below = _where(rec, v, lambda a, axis, lo=r.min: (a < lo).any(axis=axis))
-            tally.issue(f"{r.key}{part}", f"has values below {r.min}", below, batch)
+            tally.issue(f"{r.key}{part}", f"has values below {r.min}", spread(r.key, below), batch)
         if r.max is not None:
             above = _where(rec, v, lambda a, axis, hi=r.max: (a > hi).any(axis=axis))
-            tally.issue(f"{r.key}{part}", f"has values above {r.max}", above, batch)
+            tally.issue(f"{r.key}{part}", f"has values above {r.max}", spread(r.key, above), batch)
         if r.quat_norm is not None:
             s, tol = r.quat_norm.start, r.quat_norm.tol
             norm = np.linalg.norm(x[:, s : s + 4].astype(np.float64), axis=1)
             what = f"has a quaternion norm off 1 by more than {tol}"
-            tally.issue(f"{r.key}[{s}:{s + 4}]", what, rec & ~(np.abs(norm - 1.0) <= tol), batch)
+            tally.issue(f"{r.key}[{s}:{s + 4}]", what, spread(r.key, rec & ~(np.abs(norm - 1.0) <= tol)), batch)
     if t.language:
         empty = np.array([not _text(s).strip() for s in batch[INSTRUCTION]], dtype=bool)
         tally.issue("language_instruction", "is empty", empty, batch)

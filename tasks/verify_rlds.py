@@ -70,51 +70,9 @@ def rlds_schema(builder: tfds.core.DatasetBuilder, dataset_dir: Path) -> ExportS
 
 
 def resize_uint8(image: tf.Tensor, height: int, width: int) -> tf.Tensor:
-    """(H, W, 3) uint8 -> (height, width, 3) uint8: bilinear with antialias, rounded and clipped."""
+    """(..., H, W, 3) uint8 -> (..., height, width, 3) uint8: bilinear with antialias, rounded and clipped."""
     resized = tf.image.resize(image, (height, width), method="bilinear", antialias=True)
     return tf.cast(tf.clip_by_value(tf.round(resized), 0.0, 255.0), tf.uint8)
-
-
-def _step_inputs(t: Target, plan: Plan, has_language: bool):
-    """A ``tf.data`` map function: one RLDS step -> the target's inputs (keys as :func:`check_batch` wants).
-
-    The step's frames arrive PNG-encoded (decoding skipped in ``as_dataset``); they are decoded and
-    resized only where ``framed`` is true, zeros elsewhere.
-    """
-
-    def fn(index: tf.Tensor, step: dict[str, Any], episode_id: tf.Tensor, framed: tf.Tensor) -> dict[str, tf.Tensor]:
-        obs = step["observation"]
-        out: dict[str, tf.Tensor] = {}
-        for cam in t.cameras:
-            zeros = tf.zeros((cam.height, cam.width, 3), tf.uint8)
-            if cam.name in plan.absent:
-                out[cam.name] = zeros
-            else:
-                png, h, w = obs[cam.name], cam.height, cam.width
-                out[cam.name] = tf.cond(
-                    framed,
-                    lambda png=png, h=h, w=w: resize_uint8(tf.io.decode_png(png, channels=3), h, w),
-                    lambda z=zeros: z,
-                )
-        for p in t.proprio:
-            out[p.key] = tf.cast(obs[p.key], tf.float32)
-        out[t.action.key] = tf.cast(step[t.action.key], tf.float32)
-        bits = [
-            tf.constant(False)
-            if m in plan.absent
-            else obs["modality_mask"][plan.mask_cols[m]]
-            if m in plan.mask_cols
-            else tf.constant(True)
-            for m in t.modalities
-        ]
-        out[MASK] = tf.stack(bits) if bits else tf.zeros((0,), tf.bool)
-        out[INSTRUCTION] = step["language_instruction"] if has_language else tf.constant("")
-        out[EPISODE] = episode_id
-        out[STEP] = index
-        out[FRAMES] = framed
-        return out
-
-    return fn
 
 
 def _skip_frames(builder: tfds.core.DatasetBuilder) -> dict[str, Any]:
@@ -128,35 +86,86 @@ def _skip_frames(builder: tfds.core.DatasetBuilder) -> dict[str, Any]:
     return {"steps": {"observation": skip}}
 
 
-def shared_pipeline(
+def _frame_sizes(active: Sequence[tuple[Target, Plan, Tally]]) -> list[tuple[str, int, int]]:
+    """Every (camera, height, width) the active targets read: each is decoded and resized once for all."""
+    sizes = {(c.name, c.height, c.width) for t, plan, _ in active for c in t.cameras if c.name not in plan.absent}
+    return sorted(sizes)
+
+
+def episode_pipeline(
     builder: tfds.core.DatasetBuilder,
     split: str,
-    inputs: dict[str, Any],
+    sizes: Sequence[tuple[str, int, int]],
     *,
     take: int,
-    batch: int,
     frame_stride: int = FRAME_STRIDE,
 ) -> tf.data.Dataset:
-    """The split's first ``take`` episodes flattened to steps, each step as every target's inputs.
+    """The split's first ``take`` episodes, one element per episode, as the targets' loaders read them.
 
-    Elements are ``{target name: its inputs}``: a step's frames are decoded once for all targets,
-    on the steps :func:`tasks.verify.frame_steps` picks (every ``frame_stride``-th and the last).
-    ``inputs`` maps target names to :func:`_step_inputs` functions.
+    Each element holds the episode's steps batched: every vector, the modality mask and the
+    instruction for all T steps, ``framed`` (T,) bool (every ``frame_stride``-th step and the last, as
+    :func:`tasks.verify.frame_steps`), and for each (camera, height, width) in ``sizes`` the framed
+    steps' PNGs decoded and resized, ``(F, height, width, 3)`` uint8 (the only frames decoded).
     """
     episodes = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder)).take(take)
-    stride = tf.constant(max(frame_stride, 1), tf.int64)
+    stride = tf.constant(max(frame_stride, 1), tf.int32)
 
-    def steps(episode: dict[str, Any]) -> tf.data.Dataset:
+    def one(episode: dict[str, Any]) -> dict[str, Any]:
+        steps = episode["steps"].batch(2**31 - 1).get_single_element()  # (T, ...) of every step
+        obs = steps["observation"]
+        last = tf.cast(steps["is_last"], tf.bool)
+        framed = tf.logical_or(tf.equal(tf.range(tf.shape(last)[0]) % stride, 0), last)
+        out: dict[str, Any] = {"framed": framed, "action": steps["action"]}
+        if "action_joint" in steps:
+            out["action_joint"] = steps["action_joint"]
+        out["observation"] = {k: v for k, v in obs.items() if v.dtype != tf.string}  # the vectors and the mask
+        if "language_instruction" in steps:
+            out["language_instruction"] = steps["language_instruction"]
         meta = episode.get("episode_metadata", {})
-        eid = meta["episode_id"] if "episode_id" in meta else tf.constant(split)
+        out["episode_id"] = meta["episode_id"] if "episode_id" in meta else tf.constant(split)
+        for cam in dict.fromkeys(c for c, _, _ in sizes):
+            H, W, _ = builder.info.features["steps"].feature["observation"][cam].shape
+            decoded = tf.map_fn(  # (F, H, W, 3): each framed step's PNG decoded once
+                lambda png: tf.io.decode_png(png, channels=3),
+                tf.boolean_mask(obs[cam], framed),
+                fn_output_signature=tf.TensorSpec((H, W, 3), tf.uint8),
+            )
+            for _, h, w in (x for x in sizes if x[0] == cam):
+                out[f"{cam}@{h}x{w}"] = decoded if (h, w) == (H, W) else resize_uint8(decoded, h, w)
+        return out
 
-        def one(i: tf.Tensor, s: dict[str, Any]) -> dict[str, Any]:
-            framed = tf.logical_or(tf.equal(i % stride, 0), tf.cast(s["is_last"], tf.bool))
-            return {n: fn(i, s, eid, framed) for n, fn in inputs.items()}
+    return episodes.map(one).prefetch(2)
 
-        return episode["steps"].enumerate().map(one)
 
-    return episodes.flat_map(steps).batch(batch).prefetch(2)
+def target_batch(t: Target, plan: Plan, ep: dict[str, Any], has_language: bool) -> dict[str, Any]:
+    """One episode element of :func:`episode_pipeline` as the target's inputs (keys as :func:`check_batch`)."""
+    framed = np.asarray(ep["framed"], dtype=bool)
+    T, F = framed.shape[0], int(framed.sum())
+    obs = ep["observation"]
+    out: dict[str, Any] = {}
+    for cam in t.cameras:
+        absent = cam.name in plan.absent
+        out[cam.name] = (
+            np.zeros((F, cam.height, cam.width, 3), np.uint8) if absent else ep[f"{cam.name}@{cam.height}x{cam.width}"]
+        )
+    for p in t.proprio:
+        out[p.key] = np.asarray(obs[p.key])
+    out[t.action.key] = np.asarray(ep[t.action.key])
+    full = np.asarray(obs["modality_mask"], dtype=bool) if "modality_mask" in obs else np.ones((T, 0), bool)
+    cols = [
+        np.zeros(T, bool)
+        if m in plan.absent
+        else full[:, plan.mask_cols[m]]
+        if m in plan.mask_cols
+        else np.ones(T, bool)
+        for m in t.modalities
+    ]
+    out[MASK] = np.stack(cols, axis=1) if cols else np.zeros((T, 0), bool)
+    out[INSTRUCTION] = np.asarray(ep["language_instruction"]) if has_language else np.array([b""] * T, dtype=object)
+    out[EPISODE] = np.array([ep["episode_id"]] * T, dtype=object)
+    out[STEP] = np.arange(T)
+    out[FRAMES] = framed
+    return out
 
 
 def _bins(n: int, k: int) -> list[tuple[int, int]]:
@@ -224,7 +233,6 @@ def verify_rlds(
     targets: Sequence[Target],
     *,
     max_episodes: int = 100,
-    batch_size: int = 64,
     mask_names: Sequence[str] | None = None,
     frame_stride: int = FRAME_STRIDE,
 ) -> dict[str, Any]:
@@ -234,7 +242,6 @@ def verify_rlds(
         dataset_dir: ``<data_dir>/<name>/<version>/`` (holds ``dataset_info.json``).
         targets: the targets (those without ``rlds`` in their ``loaders`` are reported skipped).
         max_episodes: episodes read per target, over the splits in train, val, test order.
-        batch_size: steps per tf.data batch.
         mask_names: the modality mask's names, when the dataset's ``modality_mask`` doc does not list them.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step).
 
@@ -261,10 +268,10 @@ def verify_rlds(
             by_name[t.name] = Tally(t, "rlds", plan).result(splits={})
         else:
             active.append((t, plan, Tally(t, "rlds", plan)))
-    # one tf.data pass for every target: each step's PNGs are decoded once
+    # one tf.data pass for every target: each frame is decoded once, resized once per size a target reads
     per_split: dict[str, int] = {}
     if active:
-        inputs = {t.name: _step_inputs(t, plan, schema.has_language) for t, plan, _ in active}
+        sizes = _frame_sizes(active)
         policies = {t.name: NumpyPolicy(t) for t, _, _ in active}
         lead = active[0][2]  # every active tally sees the same episodes
         for split in splits:
@@ -272,11 +279,12 @@ def verify_rlds(
             if left <= 0:
                 break
             before = len(lead.episodes)
-            pipeline = shared_pipeline(builder, split, inputs, take=left, batch=batch_size, frame_stride=frame_stride)
-            for batch in pipeline.as_numpy_iterator():
-                for t, _, tally in active:
-                    check_batch(tally, batch[t.name])
-                    framed = rows(batch[t.name], batch[t.name][FRAMES])
+            pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride)
+            for ep in pipeline.as_numpy_iterator():
+                for t, plan, tally in active:
+                    batch = target_batch(t, plan, ep, schema.has_language)
+                    check_batch(tally, batch)
+                    framed = rows(batch, batch[FRAMES], cameras=[c.name for c in t.cameras])
                     if len(framed[FRAMES]):
                         check_forward(tally, policies[t.name](framed), framed)
             per_split[split] = len(lead.episodes) - before

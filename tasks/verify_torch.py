@@ -330,11 +330,13 @@ def verify_hdf5(
                 for batch in loader:
                     for t, _, _ in members:
                         arrays = _numpy(batch[t.name])
-                        check_batch(tallies[t.name], arrays)
                         picked = arrays[FRAMES]
+                        cams = [c.name for c in t.cameras]
+                        arrays |= {c: arrays[c][picked] for c in cams}  # the loader's zeros on the other steps
+                        check_batch(tallies[t.name], arrays)
                         if picked.any():
                             sub = _select(batch[t.name], picked)
-                            check_forward(tallies[t.name], policies[t.name](sub).numpy(), rows(arrays, picked))
+                            check_forward(tallies[t.name], policies[t.name](sub).numpy(), rows(arrays, picked, cams))
         finally:
             data.close()
     split_of = {p.stem: s for s, p in chosen}

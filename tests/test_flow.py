@@ -232,10 +232,10 @@ def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_p
     victim = next(s for s, v in labels.items() if not v["faults"])
     real_align = episode_stages.align
 
-    def flaky(rec, ctx):
+    def flaky(rec, ctx, memo=None):
         if rec["episode_id"] == victim:
             raise MemoryError("simulated worker trouble")
-        return real_align(rec, ctx)
+        return real_align(rec, ctx, memo)
 
     monkeypatch.setattr(episode_stages, "align", flaky)
     rep = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
