@@ -69,6 +69,7 @@ export:
     depth_every: 10
     relative_accuracy: 0.005           # quantiles within 0.5% of the true value (DDSketch)
   png_compression: 3                   # zlib level of the RLDS export's PNG frames (lossless at any level)
+  depth_zlib_level: 3                  # zlib level of its float32 depth tensors (TFDS's default 6: 2x the time)
   hdf5_layouts: [contract]             # add robomimic and/or act for those loaders
   act_pad_to: null                     # ACT layout: pad to this many steps (null: the longest episode)
   targets: [rt2, octo, openvla, diffusion_policy]   # conf/targets/*.yaml checked by the verify stage
@@ -76,5 +77,6 @@ export:
   verify_frame_stride: 4               # frames decoded on every 4th step and the last; vectors on every step
 
 runner:
-  kind: threads                  # the local thread pool (Dask through prefect-dask is not wired yet)
-  max_workers: 2
+  kind: processes                # Prefect's process pool (h5py serialises threads on one lock); or threads
+  max_workers: 2                 # task runs at once; also the export's and RLDS writer's worker processes
+  episodes_per_task: 1           # episodes one task run carries through every per-episode stage

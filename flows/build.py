@@ -74,6 +74,20 @@ def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
     return [episode_stages.reject(r, Check.INTERNAL, why) for r in batch]
 
 
+@flow(name="databuild-episodes", log_prints=False)
+def episodes_flow(
+    raw_root: str, calib_root: str, out_root: str, config_path: str, batches: list[list[Record]]
+) -> list[Record]:
+    """The per-episode fan-out, on the task runner ``conf/pipeline.yaml`` names (set by :func:`build_dataset`).
+
+    A subflow, so that its runner's workers (processes, or a Dask cluster's) serve only this phase
+    and are gone before the dataset stages start theirs.
+    """
+    ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
+    futures = episodes_task.map(batches, ctx=unmapped(ctx)) if batches else []
+    return [r for f, b in zip(futures, batches, strict=True) for r in _settle(f, b)]
+
+
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
 def build_dataset(
     raw_root: str,
@@ -88,14 +102,14 @@ def build_dataset(
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
     records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
     batches = _batches(records, ctx.cfg.runner.episodes_per_task)
-    futures = episodes_task.map(batches, ctx=unmapped(ctx)) if batches else []
-    settled = [r for f, b in zip(futures, batches, strict=True) for r in _settle(f, b)]
+    fan_out = episodes_flow.with_options(task_runner=task_runner(ctx.cfg.runner))
+    settled = fan_out(raw_root, calib_root, out_root, config_path, batches)
     report = assemble_task(settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started)
     return report
 
 
 def task_runner(runner: RunnerConfig) -> TaskRunner:
-    """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names."""
+    """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names, for the per-episode fan-out."""
     if runner.kind == "processes":
         return ProcessPoolTaskRunner(max_workers=runner.max_workers)
     return ThreadPoolTaskRunner(max_workers=runner.max_workers)
@@ -110,7 +124,4 @@ def run_build(
     version: str | None = None,
 ) -> Record:
     """Run the flow with the task runner the config asks for."""
-    ctx = load_context(raw_root, calib_root, out_root, config_path)
-    return build_dataset.with_options(task_runner=task_runner(ctx.cfg.runner))(
-        str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version
-    )
+    return build_dataset(str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version)

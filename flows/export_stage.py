@@ -22,7 +22,7 @@ from tasks import stats as stats_mod
 from tasks.atomic import write_json_atomic
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
 from tasks.modality_spec import ModalitySpec
-from tasks.parallel import bounded_map
+from tasks.parallel import bounded_map, in_subprocess
 from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
 from tasks.vocab import ModalityKind, Split, Stage
 
@@ -34,9 +34,7 @@ ARRAY_KEYS = {"state": "state", "actions": "action", "action_joint": "action_joi
 CHANNEL_NAMES = {"action": ACTION_LAYOUT, "state": POSE_LAYOUT}
 
 
-def episode_partials(
-    name: str, array: Any, spec: ModalitySpec, stats: dict[str, Any]
-) -> tuple[str, dict[str, Any]]:
+def episode_partials(name: str, array: Any, spec: ModalitySpec, stats: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """The statistics key and JSON partial of one exported array."""
     key = ARRAY_KEYS.get(name, name)
     m = spec.get(name)
@@ -157,9 +155,7 @@ def export_episodes(
 
 
 def _masks(finalized: dict[str, dict[str, Any]]) -> dict[str, list[bool]]:
-    return {
-        k: stats_mod.normalization_mask(k, len(s["mean"]), CHANNEL_NAMES.get(k)) for k, s in finalized.items()
-    }
+    return {k: stats_mod.normalization_mask(k, len(s["mean"]), CHANNEL_NAMES.get(k)) for k, s in finalized.items()}
 
 
 def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: dict[str, Any]) -> dict[str, Any]:
@@ -185,9 +181,7 @@ def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: d
     finalized = {k: stats_mod.finalize(stats_mod.merge_all(v)) for k, v in sorted(by_key.items())}
     masks = _masks(finalized)
     counts = {"num_transitions": transitions, "num_trajectories": len(train)}
-    ours = stats_mod.stats_json(
-        finalized, masks, **counts, episodes=list(train), alpha=cfg_stats["relative_accuracy"]
-    )
+    ours = stats_mod.stats_json(finalized, masks, **counts, episodes=list(train), alpha=cfg_stats["relative_accuracy"])
     ours["settings"] = cfg_stats
     octo_name = stats_mod.octo_statistics_filename("\n".join(e["key"] for e in train.values()))
     write_json_atomic(staging / "stats.json", ours)
@@ -200,6 +194,19 @@ def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: d
 def _steps(doc: dict[str, Any]) -> int:
     """Steps of one episode: the count of its action partial (every step has an action)."""
     return int(doc["partials"]["action"]["count"][0])
+
+
+def _write_rlds(staging: Path, data_dir: Path, spec: Any, workers: int, export: dict[str, Any]) -> Path:
+    from tasks.rlds import builder  # tensorflow loads only here, in the writer's process
+
+    return builder.write_rlds(
+        staging,
+        data_dir,
+        spec,
+        workers=workers,
+        png_level=export["png_compression"],
+        zlib_level=export["depth_zlib_level"],
+    )
 
 
 def export_rlds(
@@ -215,16 +222,20 @@ def export_rlds(
     if not hdf5_keys:
         return {"computed": 0, "cached": 0, "seconds": 0.0, "key": None}
     inputs = {"episodes": sorted(hdf5_keys), "dataset": dataset, "version": version, "spec": ctx.spec_sha256}
-    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, ctx.cfg.slice("export.png_compression"), inputs)
+    key = stage_key(
+        Stage.EXPORT_RLDS.value,
+        RLDS_STAGE_VERSION,
+        ctx.cfg.slice("export.png_compression", "export.depth_zlib_level"),
+        inputs,
+    )
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        from tasks.rlds import builder  # tensorflow loads only when there is something to write
         from tasks.rlds.spec import spec_from_modalities
 
         spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
-        out = builder.write_rlds(
-            staging, d, spec, workers=ctx.cfg.runner.max_workers, png_level=ctx.cfg.export.png_compression
-        )
+        # in a process of its own: tensorflow (~600 MB) never loads into the build process
+        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level"})
+        out = in_subprocess(_write_rlds, staging, d, spec, ctx.cfg.runner.max_workers, export)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
 

@@ -145,6 +145,9 @@ class ExportConfig(_Strict):
     )
     stats: StatsConfig = StatsConfig()
     png_compression: int = Field(3, ge=0, le=9, description="zlib level of the RLDS export's PNG frames")
+    depth_zlib_level: int = Field(
+        3, ge=1, le=9, description="zlib level of the RLDS export's depth tensors (TFDS's own is 6: twice the time)"
+    )
     hdf5_layouts: tuple[Literal["contract", "robomimic", "act"], ...] = Field(
         ("contract",), description="HDF5 layouts: contract (always), robomimic, act (ALOHA)"
     )

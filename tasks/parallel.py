@@ -53,3 +53,13 @@ def bounded_map(
         finally:
             for f in pending:
                 f.cancel()
+
+
+def in_subprocess(fn: Callable[..., R], *args: Any) -> R:
+    """``fn(*args)`` in one spawned process that exits when it returns: what it imports and holds goes with it.
+
+    For a heavy one-off (TensorFlow's hundreds of MB for the RLDS writer) that the long-lived build
+    process should never carry. An exception in ``fn`` is raised here.
+    """
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()

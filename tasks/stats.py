@@ -140,8 +140,14 @@ class VectorPartial:
         """JSON-able form."""
         bounds = {k: [v if math.isfinite(v) else None for v in getattr(self, k)] for k in ("min", "max")}
         sketches = [s.to_json() for s in self.sketches]
-        return {"type": "vector", "count": list(self.count), "mean": list(self.mean), "m2": list(self.m2),
-                **bounds, "sketches": sketches}
+        return {
+            "type": "vector",
+            "count": list(self.count),
+            "mean": list(self.mean),
+            "m2": list(self.m2),
+            **bounds,
+            "sketches": sketches,
+        }
 
     @classmethod
     def from_json(cls, d: dict) -> VectorPartial:
@@ -343,25 +349,54 @@ def _mask(key: str, stats: dict, masks: Masks) -> list[bool]:
     return mask
 
 
-def stats_json(finalized: Mapping[str, dict], masks: Masks, *, num_transitions: int, num_trajectories: int,
-               episodes: Iterable[str], split: str = "train", alpha: float = ALPHA) -> dict:
+def stats_json(
+    finalized: Mapping[str, dict],
+    masks: Masks,
+    *,
+    num_transitions: int,
+    num_trajectories: int,
+    episodes: Iterable[str],
+    split: str = "train",
+    alpha: float = ALPHA,
+) -> dict:
     """Our stats.json: counts, sorted episode ids, the quantile method, per key statistics and mask (default True)."""
     keys = {k: {**s, "mask": _mask(k, s, masks)} for k, s in sorted(finalized.items())}
-    return {"split": split, "num_transitions": int(num_transitions), "num_trajectories": int(num_trajectories),
-            "episodes": sorted(episodes), "quantile_method": "ddsketch", "quantile_relative_accuracy": alpha,
-            "image_quantile_method": "exact-histogram-256", "keys": keys}
+    return {
+        "split": split,
+        "num_transitions": int(num_transitions),
+        "num_trajectories": int(num_trajectories),
+        "episodes": sorted(episodes),
+        "quantile_method": "ddsketch",
+        "quantile_relative_accuracy": alpha,
+        "image_quantile_method": "exact-histogram-256",
+        "keys": keys,
+    }
 
 
 def _octo_block(finalized: Mapping[str, dict], masks: Masks, key: str) -> dict:
     if key not in finalized:
         raise KeyError(f"Octo statistics need key {key!r}; have {sorted(finalized)}")
     s = finalized[key]
-    return {"mean": s["mean"], "std": s["std"], "max": s["max"], "min": s["min"], "p99": s["q99"], "p01": s["q01"],
-            "mask": _mask(key, s, masks)}
+    return {
+        "mean": s["mean"],
+        "std": s["std"],
+        "max": s["max"],
+        "min": s["min"],
+        "p99": s["q99"],
+        "p01": s["q01"],
+        "mask": _mask(key, s, masks),
+    }
 
 
-def octo_statistics(finalized: Mapping[str, dict], masks: Masks, *, num_transitions: int, num_trajectories: int,
-                    action_key: str = "action", proprio_key: str | None = "state") -> dict:
+def octo_statistics(
+    finalized: Mapping[str, dict],
+    masks: Masks,
+    *,
+    num_transitions: int,
+    num_trajectories: int,
+    action_key: str = "action",
+    proprio_key: str | None = "state",
+) -> dict:
     """Octo's dataset_statistics JSON: action and proprio blocks (proprio left out when proprio_key is None)."""
     out = {"action": _octo_block(finalized, masks, action_key)}
     if proprio_key is not None:

@@ -238,7 +238,12 @@ def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_p
         return real_align(rec, ctx, memo)
 
     monkeypatch.setattr(episode_stages, "align", flaky)
-    rep = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
+    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg["runner"] = {"kind": "threads", "max_workers": 2, "episodes_per_task": 3}  # in this process: patched
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
+    rep = run_build(sim / "raw", sim / "calib", out, conf / "pipeline.yaml")
     by = _by_id(rep)
     assert by[victim]["status"] == "rejected"
     assert by[victim]["reasons"] == [

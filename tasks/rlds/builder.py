@@ -221,6 +221,7 @@ def write_rlds(
     workers: int = 1,
     png_level: int | None = None,
     buffer_mb: int = 64,
+    zlib_level: int | None = None,
 ) -> Path:
     """Prepare the RLDS dataset offline; returns ``<data_dir>/<name>/<version>/``.
 
@@ -238,6 +239,8 @@ def write_rlds(
         workers: processes reading and PNG-encoding episodes (see :func:`make_builder`).
         png_level: PNG zlib level when the workers encode (see :func:`make_builder`).
         buffer_mb: TFDS's in-memory shuffle buffer; beyond it examples spill to disk.
+        zlib_level: zlib level of the depth tensors (``Encoding.ZLIB``); None keeps TFDS's (6).
+            Any level reads back the same bytes; 3 costs half of 6's time for ~30% more bytes.
 
     Returns:
         The dataset directory.
@@ -268,9 +271,37 @@ def write_rlds(
             raise ValueError("this TFDS release's DownloadConfig has no num_shards")
         config["num_shards"] = num_shards
     # TFDS makes <download_dir>/extracted even when nothing is downloaded: keep it out of data_dir.
-    with tempfile.TemporaryDirectory(prefix="databuild-rlds-downloads-") as download_dir, _shuffle_buffer(buffer_mb):
+    with (
+        tempfile.TemporaryDirectory(prefix="databuild-rlds-downloads-") as download_dir,
+        _shuffle_buffer(buffer_mb),
+        _zlib_level(zlib_level),
+    ):
         builder.download_and_prepare(download_dir=download_dir, download_config=tfds.download.DownloadConfig(**config))
     return Path(builder.data_dir)
+
+
+@contextlib.contextmanager
+def _zlib_level(level: int | None) -> Iterator[None]:
+    """Compress ``Encoding.ZLIB`` tensors at ``level`` while the dataset is written (None: TFDS's default).
+
+    TFDS calls ``zlib.compress(bytes)`` (level 6) in its writer's one process, the serial part of the
+    RLDS export; the stream format does not depend on the level, so every reader is unaffected.
+    """
+    if level is None:
+        yield
+        return
+    import zlib
+
+    from tensorflow_datasets.core.features import tensor_feature
+
+    before = tensor_feature.zlib
+    tensor_feature.zlib = types.SimpleNamespace(
+        compress=lambda data: zlib.compress(data, level), decompress=zlib.decompress
+    )
+    try:
+        yield
+    finally:
+        tensor_feature.zlib = before
 
 
 @contextlib.contextmanager

@@ -151,5 +151,3 @@ def read_episode(path: Path | str, spec: RldsSpec, png_level: int | None = None)
                 }
             )
     return episode_id, {"steps": steps, "episode_metadata": {**fields, "metadata_json": metadata_json}}
-
-

@@ -200,8 +200,6 @@ def spec_from_export(
     )
 
 
-
-
 def spec_from_modalities(
     modalities: ModalitySpec, shapes: Mapping[str, tuple[int, ...]], *, name: str, version: str
 ) -> RldsSpec:
