@@ -282,6 +282,7 @@ def verify(
             rlds_dir=rlds_dir if rlds_dir.is_dir() else None,
             max_episodes=ctx.cfg.export.verify_max_episodes,
             frame_stride=ctx.cfg.export.verify_frame_stride,
+            workers=2 if ctx.cfg.export.verify_side_by_side else 1,
         )
         result = json.loads(json.dumps(result).replace(str(staging), "<export>"))
         write_json_atomic(d / "verify.json", result)

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 import pinocchio as pin
 
 from tasks.kinematics import RobotModel
@@ -214,6 +213,8 @@ def depth_at_projection(
     crop = np.ascontiguousarray(depth[v0 : v + half + 1, u0 : u + half + 1], dtype=np.float32)  # (h, w)
     crop[~np.isfinite(crop) | (crop < 0)] = 0.0
     h, w = crop.shape
+    import open3d as o3d  # here, not at the top: 160 MB the build process (which never runs this) does not need
+
     intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2] - u0, K[1, 2] - v0)
     cloud = o3d.geometry.PointCloud.create_from_depth_image(
         o3d.geometry.Image(crop), intrinsic, depth_scale=1.0, depth_trunc=DEPTH_TRUNC_M

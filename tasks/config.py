@@ -156,6 +156,9 @@ class ExportConfig(_Strict):
         ("rt2", "octo", "openvla", "diffusion_policy"), description="conf/targets/<name>.yaml the verify stage checks"
     )
     verify_max_episodes: int = Field(100, ge=1, description="episodes each dataloader check reads per export")
+    verify_side_by_side: bool = Field(
+        False, description="run the tf.data and torch checks at once (faster; peak memory both loaders')"
+    )
     verify_frame_stride: int = Field(
         4, ge=1, description="verify decodes the frames of every k-th step and the last (1: every step)"
     )

@@ -332,14 +332,16 @@ def verify_export(
         rlds_dir: the RLDS dataset (``<export>/rlds/<name>/<version>``); None verifies HDF5 only
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
-        workers: processes (the two loaders run side by side with 2; 1 runs both here).
+        workers: 2 runs the two loaders side by side, each in a process of its own; 1 runs them one
+            after the other, each in a process of its own (peak memory: one loader's, ~1.3 GB for
+            tensorflow's); 0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step of an episode and its last
             (1: every step); every step's vectors, mask and language are checked either way.
 
     Returns:
         The JSON-able combined result.
     """
-    from tasks.parallel import bounded_map
+    from tasks.parallel import bounded_map, in_subprocess
 
     jobs = [("hdf5", str(export_dir))]
     not_verified: list[str] = []
@@ -347,9 +349,12 @@ def verify_export(
         jobs.insert(0, ("rlds", str(rlds_dir)))
     else:
         not_verified = [f"{t.name}: rlds (no rlds_dir given)" for t in targets if "rlds" in t.loaders]
-    # one process per loader, both at once: each loader's memory (TF's, torch's) goes when it ends
     args = (list(targets), max_episodes, frame_stride)
-    results = [r for rs in bounded_map(_verify_loader, jobs, workers=workers, args=args) for r in rs]
+    if workers == 1:
+        per_loader = [in_subprocess(_verify_loader, job, *args) for job in jobs]
+    else:
+        per_loader = list(bounded_map(_verify_loader, jobs, workers=max(workers, 1), args=args))
+    results = [r for rs in per_loader for r in rs]
     return {
         "passed": all(r["passed"] for r in results),
         "export_dir": str(export_dir),
