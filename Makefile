@@ -9,7 +9,7 @@ TFDS_OLD := $(VENV)/tfds-4.9.2
 export TF_CPP_MIN_LOG_LEVEL := 2
 export TF_ENABLE_ONEDNN_OPTS := 0
 
-.PHONY: demo test lint system-deps venv clean
+.PHONY: demo test lint system-deps browser-deps venv clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
@@ -31,6 +31,14 @@ system-deps:
 	  { echo "could not install libusb-1.0-0: run 'apt-get install libusb-1.0-0' as root"; exit 1; }; \
 	fi
 
+# The review page's test renders it in headless Chromium (Debian package chromium, /usr/bin/chromium).
+browser-deps:
+	@if [ ! -x /usr/bin/chromium ]; then \
+	  echo "installing chromium (the review page's browser test renders review.html with it)"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium) \
+	    >/dev/null 2>&1 || { echo "could not install chromium: run 'apt-get install chromium' as root"; exit 1; }; \
+	fi
+
 demo: $(STAMP) system-deps
 	$(VENV)/bin/databuild simulate --out $(DEMO) --episodes 16 --seed 7 --faults all
 	$(VENV)/bin/databuild build --raw $(DEMO)/raw --calib $(DEMO)/calib --out $(DEMO)/out
@@ -38,7 +46,7 @@ demo: $(STAMP) system-deps
 lint: $(STAMP)
 	$(VENV)/bin/ruff check flows tasks tests bench
 
-test: $(STAMP) system-deps lint
+test: $(STAMP) system-deps browser-deps lint
 	$(PY) -m pytest
 
 clean:

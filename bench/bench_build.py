@@ -35,7 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class _Sampler:
-    """Samples the resident memory of this process and of all its descendants every 0.2 s.
+    """Samples the resident memory of this process and of all its descendants every 0.05 s.
+
+    (A short-lived worker, such as the verify stage's on 10 episodes, peaks for a second or two.)
 
     (``getrusage(RUSAGE_CHILDREN)`` is no use here: a spawned worker's maxrss counts the parent's
     pages it was forked with.)
@@ -52,7 +54,7 @@ class _Sampler:
     def _run(self) -> None:
         import psutil
 
-        while not self._stop.wait(0.2):
+        while not self._stop.wait(0.05):
             try:
                 me = self.me.memory_info().rss / 2**20
                 kids = []

@@ -9,11 +9,13 @@ from typing import Any
 
 from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import NO_CACHE
-from prefect.futures import PrefectFuture
+from prefect.futures import PrefectFuture, as_completed
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
 from flows import dataset_stages, episode_stages
 from flows.context import BuildContext, load_context
+from flows.presentation import card_summary
+from flows.progress import EpisodeProgress, publish_outcomes
 from tasks.config import RunnerConfig
 from tasks.vocab import Check
 
@@ -76,7 +78,12 @@ def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
 
 @flow(name="databuild-episodes", log_prints=False)
 def episodes_flow(
-    raw_root: str, calib_root: str, out_root: str, config_path: str, batches: list[list[Record]]
+    raw_root: str,
+    calib_root: str,
+    out_root: str,
+    config_path: str,
+    batches: list[list[Record]],
+    progress_bars: bool = False,
 ) -> list[Record]:
     """The per-episode fan-out, on the task runner ``conf/pipeline.yaml`` names (set by :func:`build_dataset`).
 
@@ -85,7 +92,14 @@ def episodes_flow(
     """
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
     futures = episodes_task.map(batches, ctx=unmapped(ctx)) if batches else []
-    return [r for f, b in zip(futures, batches, strict=True) for r in _settle(f, b)]
+    batch_of = {f.task_run_id: (i, b) for i, (f, b) in enumerate(zip(futures, batches, strict=True))}
+    settled: dict[int, list[Record]] = {}
+    with EpisodeProgress(episode_stages.STAGES, sum(len(b) for b in batches), terminal=progress_bars) as progress:
+        for f in as_completed(list(futures)):
+            i, batch = batch_of[f.task_run_id]
+            settled[i] = _settle(f, batch)
+            progress.finished(settled[i])
+    return [r for i in range(len(batches)) for r in settled[i]]
 
 
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
@@ -96,15 +110,22 @@ def build_dataset(
     config_path: str,
     dataset: str | None = None,
     version: str | None = None,
+    progress_bars: bool = False,
 ) -> Record:
     """Build the dataset from raw: every parameter of the build is a flow parameter."""
     started = time.perf_counter()
+    log = get_run_logger()
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
     records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
     batches = _batches(records, ctx.cfg.runner.episodes_per_task)
     fan_out = episodes_flow.with_options(task_runner=task_runner(ctx.cfg.runner))
-    settled = fan_out(raw_root, calib_root, out_root, config_path, batches)
+    runner = ctx.cfg.runner
+    log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
+    settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
     report = assemble_task(settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started)
+    published = Path(out_root) / "export" / report["dataset"] / report["version"]
+    publish_outcomes(report, card_summary(published))
+    log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))
     return report
 
 
@@ -122,6 +143,10 @@ def run_build(
     config_path: Path,
     dataset: str | None = None,
     version: str | None = None,
+    *,
+    progress_bars: bool = False,
 ) -> Record:
-    """Run the flow with the task runner the config asks for."""
-    return build_dataset(str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version)
+    """Run the flow (the per-episode fan-out on the task runner the config asks for)."""
+    return build_dataset(
+        str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version, progress_bars
+    )

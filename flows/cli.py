@@ -8,7 +8,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
+from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE, PROJECT_ROOT
+
+DEMO_OUT = PROJECT_ROOT / "demo" / "out"  # what `make demo` builds
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,6 +45,13 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--targets", nargs="*", default=None, help="target names (default: every conf/targets/*.yaml)")
     v.add_argument("--max-episodes", type=int, default=100, help="episodes each loader reads per target")
     v.add_argument("--frame-stride", type=int, default=1, help="decode the frames of every k-th step (default: all)")
+    r = sub.add_parser("render", help="an episode as a synchronized multi-panel MP4 (and a contact sheet PNG)")
+    r.add_argument("episode", help="episode id (OUT_ROOT/processed/<id>.h5) or a path to a processed or export .h5")
+    r.add_argument("--out", required=True, type=Path, help="the MP4 to write")
+    r.add_argument("--root", type=Path, default=DEMO_OUT, help="output root of a build (default: demo/out)")
+    r.add_argument("--sheet", type=Path, help="also write a contact sheet PNG here")
+    r.add_argument("--calib", type=Path, help="calibration root, for the EE marker (default: found beside the build)")
+    r.add_argument("--fps", type=float, help="frames per second (default: the control rate)")
     return p
 
 
@@ -118,7 +127,9 @@ def _build(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        report = run_build(args.raw, args.calib, args.out, args.config, args.dataset, args.version)
+        report = run_build(
+            args.raw, args.calib, args.out, args.config, args.dataset, args.version, progress_bars=sys.stderr.isatty()
+        )
     except VerifyError as exc:
         return _fail(str(exc))
     print_summary(report, args.out, total_seconds=time.perf_counter() - t0)
@@ -215,10 +226,58 @@ def _template_shares(raw: Path, catalogue: Any) -> int:
     return 0
 
 
+def _render_path(episode: str, root: Path) -> Path | str:
+    """The .h5 file to render, or the reason (for ``_fail``) there is none."""
+    if episode.endswith(".h5") or "/" in episode or Path(episode).is_file():
+        path = Path(episode)
+        if not path.is_file():
+            return f"{path} does not exist; pass a processed or export episode .h5, or an episode id"
+        return path
+    from tasks.vocab import ID_PATTERN
+
+    if not ID_PATTERN.match(episode):
+        return f"'{episode}' is not an episode id ({ID_PATTERN.pattern}) nor a path to an .h5 file"
+    path = root / "processed" / f"{episode}.h5"
+    if not path.is_file():
+        known = sorted(p.stem for p in (root / "processed").glob("*.h5"))
+        hint = f" (it has {', '.join(known[:5])}{', ...' if len(known) > 5 else ''})" if known else ""
+        return (
+            f"episode '{episode}' not found: {path} does not exist; pass an id from {root / 'processed'}{hint}, "
+            "--root OUT_ROOT for another build, or a path to a processed or export .h5"
+        )
+    return path
+
+
+def _render(args: argparse.Namespace) -> int:
+    from tasks.render import RenderError, contact_sheet, read_episode, render_video
+
+    path = _render_path(args.episode, args.root)
+    if isinstance(path, str):
+        return _fail(path)
+    try:
+        view = read_episode(path, calib_root=args.calib)
+        video = render_video(view, args.out, fps=args.fps)
+        sheet = contact_sheet(view, args.sheet) if args.sheet is not None else None
+    except RenderError as exc:
+        return _fail(str(exc))
+    except OSError as exc:  # an unwritable --out / --sheet
+        return _fail(f"cannot write {exc.filename or args.out}: {exc.strerror or exc}; pass a writable --out/--sheet")
+    for note in view.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(
+        f"rendered {view.episode_id}: {video['frames']} frames at {video['fps']:g} fps "
+        f"({video['duration_s']:.2f} s, {video['width']}x{video['height']}) to {args.out}"
+    )
+    if sheet is not None:
+        print(f"contact sheet ({sheet['width']}x{sheet['height']}, steps {sheet['steps']}) to {args.sheet}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     args = _parser().parse_args(argv)
-    return {"simulate": _simulate, "build": _build, "templates": _templates, "verify": _verify}[args.command](args)
+    commands = {"simulate": _simulate, "build": _build, "templates": _templates, "verify": _verify, "render": _render}
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from flows import export_stage
+from flows import export_stage, presentation
 from flows.cache import publish_link, run_cached, stage_key
 from flows.context import BuildContext
 from flows.episode_stages import metadata_with_template
@@ -264,6 +264,9 @@ def assemble_dataset(
         verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_counts.pop("key"))
         write_json_atomic(staging / "splits.json", result.to_json(ledger))
         previews = _copy_previews(records, staging)
+        sheets = presentation.preview_sheets(records, ctx, staging)
+        for eid, rel in sheets.pop("paths").items():
+            previews.setdefault(eid, {})["contact_sheet"] = rel
         write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
         catalogue = load_catalogue(ctx.language_conf("tasks.yaml"), ctx.spec.names)
@@ -281,6 +284,7 @@ def assemble_dataset(
                 Stage.EXPORT_RLDS.value: rlds_counts,
                 Stage.EXPORT_LAYOUTS.value: {k: v for k, v in layouts.items() if k != "files"},
                 Stage.VERIFY.value: {k: verified.pop(k) for k in ("computed", "cached", "seconds") if k in verified},
+                Stage.PREVIEW.value: sheets,
             },
         )
         t_rep = time.perf_counter()
@@ -299,6 +303,8 @@ def assemble_dataset(
         report["stats"] = {k: v for k, v in stats.items() if k != "seconds"}
         report["layouts"] = layouts["files"]
         report["verify"] = verified
+        shown = presentation.card_and_review_page(report, records, staging, previews)
+        report["card"] = {"files": shown["files"]}
         report["stages"][Stage.REPORT.value] = {
             "computed": 1,
             "cached": 0,

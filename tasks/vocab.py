@@ -130,6 +130,7 @@ class Stage(str, Enum):
     EXPORT_RLDS = "export_rlds"
     EXPORT_LAYOUTS = "export_layouts"
     VERIFY = "verify"
+    PREVIEW = "preview"
     REPORT = "report"
 
 

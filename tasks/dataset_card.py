@@ -1,0 +1,1032 @@
+"""``dataset_card.md`` of an export: the facts of one build, gathered once, rendered by a pure function.
+
+``card_facts`` reads what the card needs (the report dict, every processed episode's modality mask, metadata,
+provenance, aligned validity, depth completion and language masks, and the export's ``splits.json``,
+``stats.json``, ``conventions.json``, ``load_example.py``, ``calibration/`` and ``robots/``); ``card_markdown``
+turns those facts into the card, computing every number from them (nothing is written by hand, so the card
+cannot drift from the data); ``write_card`` writes the plots and the card into the export. The modality
+availability matrix is also data (``availability``), so it can be compared with the files.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from tasks import plots
+from tasks.atomic import write_bytes_atomic
+from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
+from tasks.processed_io import get_json
+from tasks.vocab import Check, Severity, Split, Status
+
+CARD_FILE = "dataset_card.md"
+#: Plot name -> path inside the export (the card links these).
+PLOT_FILES = {
+    "episode_length": "plots/episode_length.png",
+    "lag_per_check": "plots/lag_per_check.png",
+    "flag_rate_per_task": "plots/flag_rate_per_task.png",
+    "action_statistics": "plots/action_statistics.png",
+}
+#: Checks whose value is a lag in seconds (plotted and summarised as a distribution).
+LAG_CHECKS = (Check.CAMERA_ACTION_LAG.value, Check.FORCE_CONTACT_LAG.value)
+#: Unit of each flagging check's value and threshold (data/README.md, "Consistency checks").
+CHECK_UNITS = {
+    Check.CAMERA_ACTION_LAG.value: "s",
+    Check.FORCE_CONTACT_LAG.value: "s",
+    Check.CAUSALITY.value: "ms",
+    Check.DEPTH_FK.value: "m",
+    Check.EE_PROJECTION.value: "px",
+    Check.JOINT_OFFSET.value: "share of image diagonal",
+    Check.JOINT_EE_VELOCITY.value: "abs(gain - 1)",
+    Check.INSTRUCTION.value: "problems",
+}
+#: Order splits are listed in.
+SPLIT_ORDER = tuple(s.value for s in Split)
+#: Statistics keys drawn in the action plot, and the channel names the conventions give them.
+ACTION_KEYS = ("action", "action_joint")
+CHANNEL_NAMES = {"action": ACTION_LAYOUT, "state": POSE_LAYOUT}
+#: Functions of ``load_example.py`` the card quotes (with the script's imports and constants before them).
+SNIPPET_FUNCTIONS = ("normalize", "with_tfds", "with_h5py")
+REQUIRED_REPORT_KEYS = ("dataset", "version", "episodes", "summary", "language")
+REQUIRED_EXPORT_FILES = ("splits.json", "conventions.json", "load_example.py")
+DEFAULT_COMPLETION_FLOOR = 0.9
+
+
+@dataclass(frozen=True)
+class DepthFacts:
+    """Depth completion (share of pixels with a return) of one depth stream of one episode."""
+
+    mean: float  # mean over the episode's steps
+    lowest: float  # its worst step
+    frames: int
+    frames_below: int  # steps below the card's completion floor
+
+
+@dataclass(frozen=True)
+class EpisodeFacts:
+    """What the card uses of one processed episode (read from ``processed/<episode_id>.h5``)."""
+
+    episode_id: str
+    status: str
+    split: str | None  # its split in splits.json, None when not exported
+    mask_names: tuple[str, ...]  # the file's /modality_mask names
+    steps: int
+    control_hz: float
+    task_id: str | None
+    template_id: str | None
+    task_variant: str | None
+    robot: str | None
+    rig_id: str | None
+    operator_id: str | None
+    success: bool | None
+    modalities: tuple[str, ...]  # present, in modality-mask order
+    valid_fraction: dict[str, float]  # per present stream: share of steps with a fresh aligned sample
+    depth: dict[str, DepthFacts]
+    narration_coverage: float | None  # share of steps with a Tier 2 narration (None: no language group)
+    caption_coverage: float | None
+    calibration: dict[str, Any]  # rig_id, calibration_id, revision, valid_from, file, sha256
+    urdf: dict[str, Any]  # urdf, urdf_sha256, ee_frame
+
+
+@dataclass(frozen=True)
+class CardFacts:
+    """Everything ``card_markdown`` renders: one export's facts, nothing else."""
+
+    dataset: str
+    version: str
+    summary: dict[str, Any]  # report.json summary: episodes and counts by status
+    report_episodes: tuple[dict[str, Any], ...]  # report.json episodes, every status
+    notes: tuple[str, ...]
+    language: dict[str, Any]  # report.json language
+    modality_names: tuple[str, ...]  # the modality mask's names, in order
+    episodes: tuple[EpisodeFacts, ...]  # every processed (non-rejected) episode, sorted by id
+    splits: dict[str, Any]  # splits.json
+    stats: dict[str, Any] | None  # stats.json (None: no train episode, so none was written)
+    stats_files: tuple[str, ...]  # the statistics files the build wrote (report.json stats.files)
+    conventions: dict[str, Any]  # conventions.json
+    snippets: dict[str, str]  # load_example.py: "preamble" and each SNIPPET_FUNCTIONS source
+    calibration_files: tuple[str, ...]  # export-relative paths under calibration/
+    robot_files: tuple[str, ...]  # export-relative paths under robots/
+    export_files: tuple[str, ...]  # top-level files of the export when the facts were gathered
+    completion_floor: float
+
+
+# --- gathering ---------------------------------------------------------------------------------------------------
+
+
+def _strings(values: Iterable[Any]) -> tuple[str, ...]:
+    return tuple(v.decode() if isinstance(v, bytes) else str(v) for v in values)
+
+
+def _share(mask: np.ndarray) -> float | None:
+    return float(np.mean(mask)) if mask.size else None
+
+
+def read_episode(
+    path: Path, *, status: str, split: str | None, completion_floor: float = DEFAULT_COMPLETION_FLOOR
+) -> EpisodeFacts:
+    """The card's facts of one processed episode.
+
+    Args:
+        path: ``processed/<episode_id>.h5``.
+        status: Its status in the report.
+        split: Its split in splits.json, or None.
+        completion_floor: Depth completion below which a step counts as poor.
+
+    Returns:
+        The episode's facts.
+
+    Raises:
+        ValueError: Naming the file, when it is not a readable processed episode.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            names = _strings(f["modality_mask"].attrs["names"])
+            mask = np.asarray(f["modality_mask"][()], dtype=bool).reshape(-1)
+            if len(names) != mask.size:
+                raise ValueError(f"/modality_mask has {mask.size} entries for {len(names)} names")
+            present = tuple(n for n, m in zip(names, mask, strict=True) if m)
+            meta, prov = get_json(f, "metadata"), get_json(f, "provenance")
+            streams = f["streams"]
+            valid = {n: _share(np.asarray(streams[n]["valid"][()], dtype=bool)) for n in present if n in streams}
+            depth = {}
+            for n in sorted(streams):
+                if "completion" in streams[n]:
+                    c = np.asarray(streams[n]["completion"][()], dtype=np.float64)
+                    if c.size:
+                        below = int(np.count_nonzero(c < completion_floor))
+                        depth[n] = DepthFacts(float(c.mean()), float(c.min()), int(c.size), below)
+            lang = f.get("language")
+            narration = None if lang is None else _share(np.asarray(lang["narration_mask"][()], dtype=bool))
+            caption = None if lang is None else _share(np.asarray(lang["caption_mask"][()], dtype=bool))
+            steps, control_hz = int(f["timestamps_ns"].shape[0]), float(f.attrs["control_hz"])
+    except (OSError, KeyError) as exc:
+        raise ValueError(f"{path}: not a readable processed episode ({exc}); rebuild it") from exc
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+    return EpisodeFacts(
+        episode_id=str(meta.get("episode_id", path.stem)),
+        status=status,
+        split=split,
+        mask_names=names,
+        steps=steps,
+        control_hz=control_hz,
+        task_id=meta.get("task_id"),
+        template_id=meta.get("template_id"),
+        task_variant=meta.get("task_variant"),
+        robot=meta.get("robot"),
+        rig_id=meta.get("rig_id"),
+        operator_id=meta.get("operator_id"),
+        success=meta.get("success"),
+        modalities=present,
+        valid_fraction={k: v for k, v in valid.items() if v is not None},
+        depth=depth,
+        narration_coverage=narration,
+        caption_coverage=caption,
+        calibration=dict(prov.get("calibration", {})),
+        urdf=dict(prov.get("robot", {})),
+    )
+
+
+def load_snippets(source: str, where: str = "load_example.py") -> dict[str, str]:
+    """The parts of ``load_example.py`` the card quotes: its imports and constants, and each snippet function.
+
+    Args:
+        source: The script's text.
+        where: Its name, for errors.
+
+    Returns:
+        ``{"preamble": ..., "normalize": ..., "with_tfds": ..., "with_h5py": ...}``, verbatim.
+
+    Raises:
+        ValueError: When the script does not parse or lacks one of ``SNIPPET_FUNCTIONS``.
+    """
+    try:
+        tree = ast.parse(source)
+    except SyntaxError as exc:
+        raise ValueError(f"{where}: not valid Python ({exc.msg}, line {exc.lineno}); regenerate it") from exc
+    functions = {n.name: ast.get_source_segment(source, n) for n in tree.body if isinstance(n, ast.FunctionDef)}
+    missing = [n for n in SNIPPET_FUNCTIONS if n not in functions]
+    if missing:
+        raise ValueError(f"{where}: lacks function(s) {missing} the dataset card quotes; regenerate it")
+    head = []
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.ClassDef | ast.If):
+            break
+        if not (isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)):  # the docstring is left out
+            head.append(node)
+    lines = source.splitlines()
+    preamble = "\n".join(lines[head[0].lineno - 1 : head[-1].end_lineno]) if head else ""
+    return {"preamble": preamble, **{n: functions[n] for n in SNIPPET_FUNCTIONS}}
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read it ({exc.strerror}); the export is incomplete") from exc
+    except ValueError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); regenerate it") from exc
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(doc).__name__}")
+    return doc
+
+
+def card_facts(
+    report: Mapping[str, Any],
+    processed: Mapping[str, Path],
+    export_dir: Path,
+    *,
+    completion_floor: float = DEFAULT_COMPLETION_FLOOR,
+) -> CardFacts:
+    """Gather the facts of one export for its card.
+
+    Args:
+        report: The report dict (report.json), with ``language`` and, when statistics were written, ``stats``.
+        processed: episode_id -> ``processed/<episode_id>.h5`` for every non-rejected episode of the report.
+        export_dir: The export version folder, already holding splits.json, conventions.json, load_example.py
+            (and stats.json when there is a train split), calibration/ and robots/.
+        completion_floor: Depth completion below which the card counts a step or an episode as poor.
+
+    Returns:
+        The facts.
+
+    Raises:
+        ValueError: On a report lacking a key, processed files that do not match the report's non-rejected
+            episodes or disagree on the modality names, or a missing or broken export file.
+    """
+    missing = [k for k in REQUIRED_REPORT_KEYS if k not in report]
+    if missing:
+        raise ValueError(f"report lacks key(s) {missing}; pass the dict assemble_dataset writes as report.json")
+    if not 0.0 < completion_floor <= 1.0:
+        raise ValueError(f"completion_floor must be in (0, 1], got {completion_floor}")
+    export_dir = Path(export_dir)
+    absent = [name for name in REQUIRED_EXPORT_FILES if not (export_dir / name).is_file()]
+    if absent:
+        raise ValueError(f"{export_dir}: lacks {absent}; write them before the dataset card")
+    entries = tuple(report["episodes"])
+    kept = {e["episode_id"]: e for e in entries if e["status"] != Status.REJECTED.value}
+    unknown, unread = sorted(set(processed) - set(kept)), sorted(set(kept) - set(processed))
+    if unknown:
+        raise ValueError(f"processed files for episodes the report does not list as kept: {unknown}")
+    if unread:
+        raise ValueError(f"no processed file given for non-rejected episode(s) {unread}; pass every one")
+    splits = _read_json(export_dir / "splits.json")
+    assigned = splits.get("episodes", {})
+    episodes, names_seen = [], {}
+    for eid in sorted(processed):
+        facts = read_episode(
+            Path(processed[eid]), status=kept[eid]["status"], split=assigned.get(eid), completion_floor=completion_floor
+        )
+        names_seen.setdefault(facts.mask_names, eid)
+        episodes.append(facts)
+    if len(names_seen) > 1:
+        raise ValueError(f"processed episodes disagree on the modality mask's names: {names_seen}; rebuild them")
+    modality_names = next(iter(names_seen), ())
+    stats_path = export_dir / "stats.json"
+    load_example = export_dir / "load_example.py"
+    return CardFacts(
+        dataset=str(report["dataset"]),
+        version=str(report["version"]),
+        summary=dict(report["summary"]),
+        report_episodes=entries,
+        notes=tuple(report.get("notes", ())),
+        language=dict(report["language"]),
+        modality_names=modality_names,
+        episodes=tuple(episodes),
+        splits=splits,
+        stats=_read_json(stats_path) if stats_path.is_file() else None,
+        stats_files=tuple(report.get("stats", {}).get("files", ())),
+        conventions=_read_json(export_dir / "conventions.json"),
+        snippets=load_snippets(load_example.read_text(encoding="utf-8"), str(load_example)),
+        calibration_files=tuple(
+            sorted(p.relative_to(export_dir).as_posix() for p in export_dir.glob("calibration/*/*"))
+        ),
+        robot_files=tuple(sorted(p.relative_to(export_dir).as_posix() for p in export_dir.glob("robots/*"))),
+        export_files=tuple(sorted(p.name for p in export_dir.iterdir() if p.is_file())),
+        completion_floor=completion_floor,
+    )
+
+
+# --- numbers the card shows --------------------------------------------------------------------------------------
+
+
+def combination_key(modalities: Sequence[str]) -> str:
+    """The availability matrix's key of one modality combination: its names in mask order joined by ``+``."""
+    return "+".join(modalities) if modalities else "none"
+
+
+def availability_of(present: Mapping[str, Sequence[str]], names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Modality combinations over episodes, most common first (ties by key).
+
+    Args:
+        present: episode_id -> the modalities it recorded.
+        names: The modality mask's names (fixes the order inside a combination).
+
+    Returns:
+        combination key -> ``{"modalities": [...], "episodes": n, "percent": 100 n / total}``.
+    """
+    order = {n: i for i, n in enumerate(names)}
+    combos = Counter(tuple(sorted(set(p), key=lambda n: (order.get(n, len(order)), n))) for p in present.values())
+    total = sum(combos.values())
+    rows = sorted(combos.items(), key=lambda kv: (-kv[1], combination_key(kv[0])))
+    return {combination_key(c): {"modalities": list(c), "episodes": n, "percent": 100.0 * n / total} for c, n in rows}
+
+
+def availability(processed: Mapping[str, Path]) -> dict[str, dict[str, Any]]:
+    """The modality availability matrix of processed episodes, read from their ``/modality_mask``.
+
+    Args:
+        processed: episode_id -> processed episode file.
+
+    Returns:
+        As ``availability_of``.
+
+    Raises:
+        ValueError: When the files disagree on the mask's names.
+    """
+    present, seen = {}, set()
+    for eid, path in sorted(processed.items()):
+        with h5py.File(path, "r") as f:
+            names = _strings(f["modality_mask"].attrs["names"])
+            mask = np.asarray(f["modality_mask"][()], dtype=bool).reshape(-1)
+        seen.add(names)
+        present[eid] = tuple(n for n, m in zip(names, mask, strict=True) if m)
+    if len(seen) > 1:
+        raise ValueError(f"processed episodes disagree on the modality mask's names: {sorted(seen)}")
+    return availability_of(present, next(iter(seen), ()))
+
+
+def _kept_entries(facts: CardFacts) -> list[dict[str, Any]]:
+    return [e for e in facts.report_episodes if e["status"] != Status.REJECTED.value]
+
+
+def check_outcomes(facts: CardFacts) -> dict[str, dict[str, Any]]:
+    """Per check of severity flag, over the processed (non-rejected) episodes of the report.
+
+    Returns:
+        check name -> ``{"episodes", "measured", "flagged", "values", "thresholds"}``: episodes carrying the check,
+        those with a value, those it failed, the values and the distinct thresholds.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for e in _kept_entries(facts):
+        for name, c in sorted(e["checks"].items()):
+            if c.get("severity") != Severity.FLAG.value:
+                continue
+            o = out.setdefault(name, {"episodes": 0, "measured": 0, "flagged": 0, "values": [], "thresholds": set()})
+            o["episodes"] += 1
+            if c.get("value") is not None:
+                o["measured"] += 1
+                o["values"].append(float(c["value"]))
+            o["flagged"] += not c["passed"]
+            if c.get("threshold") is not None:
+                o["thresholds"].add(float(c["threshold"]))
+    return {k: {**v, "thresholds": sorted(v["thresholds"])} for k, v in sorted(out.items())}
+
+
+def rejections(facts: CardFacts) -> dict[str, int]:
+    """Rejected episodes per rejecting check (a check failed with severity reject), most first."""
+    counts: Counter[str] = Counter()
+    for e in facts.report_episodes:
+        if e["status"] == Status.REJECTED.value:
+            failed = [
+                n for n, c in e["checks"].items() if not c["passed"] and c.get("severity") == Severity.REJECT.value
+            ]
+            counts.update(sorted(failed) or ["(no check named)"])
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def lag_values_ms(facts: CardFacts) -> dict[str, list[float]]:
+    """Measured values of the lag-type checks (``LAG_CHECKS``), in ms, per check name."""
+    outcomes = check_outcomes(facts)
+    return {k: [v * 1000.0 for v in o["values"]] for k, o in outcomes.items() if k.split(".")[0] in LAG_CHECKS}
+
+
+def lag_steps(facts: CardFacts) -> dict[str, dict[int, int]]:
+    """Camera-action lag in whole control steps (the check's ``lag_steps`` metric): check -> steps -> episodes."""
+    out: dict[str, Counter[int]] = {}
+    for e in _kept_entries(facts):
+        for name, m in sorted(e.get("consistency", {}).items()):
+            if name.split(".")[0] == Check.CAMERA_ACTION_LAG.value and m.get("lag_steps") is not None:
+                out.setdefault(name, Counter())[int(m["lag_steps"])] += 1
+    return {k: dict(sorted(v.items())) for k, v in sorted(out.items())}
+
+
+def unmeasured_reasons(facts: CardFacts, check: str) -> dict[str, int]:
+    """Why a check had no value, per reason its metrics give (``reason``), over the processed episodes."""
+    counts: Counter[str] = Counter()
+    for e in _kept_entries(facts):
+        c = e["checks"].get(check)
+        if c is not None and c.get("value") is None:
+            counts[str(e.get("consistency", {}).get(check, {}).get("reason") or "not given")] += 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def flag_rate_by_task(facts: CardFacts) -> dict[str, tuple[int, int]]:
+    """task_id -> (flagged, processed) episodes."""
+    out: dict[str, list[int]] = {}
+    for e in facts.episodes:
+        row = out.setdefault(e.task_id or "?", [0, 0])
+        row[0] += e.status == Status.FLAGGED.value
+        row[1] += 1
+    return {k: (v[0], v[1]) for k, v in sorted(out.items())}
+
+
+def plot_inputs(facts: CardFacts) -> dict[str, dict[str, Any]]:
+    """The keyword arguments of each plot that has data (plot name as in ``PLOT_FILES``)."""
+    out: dict[str, dict[str, Any]] = {}
+    if facts.episodes:
+        by_status: dict[str, list[int]] = {}
+        for e in facts.episodes:
+            by_status.setdefault(e.status, []).append(e.steps)
+        out["episode_length"] = {
+            "lengths": {s: by_status[s] for s in (Status.OK.value, Status.FLAGGED.value) if s in by_status},
+            "control_hz": facts.episodes[0].control_hz,
+        }
+        out["flag_rate_per_task"] = {"counts": flag_rate_by_task(facts)}
+    lags = {k: v for k, v in lag_values_ms(facts).items() if v}
+    if lags:
+        outcomes = check_outcomes(facts)
+        limits = {k: 1000.0 * max(outcomes[k]["thresholds"]) for k in lags if outcomes[k]["thresholds"]}
+        out["lag_per_check"] = {"values_ms": lags, "thresholds_ms": limits}
+    keys = {k: facts.stats["keys"][k] for k in ACTION_KEYS if facts.stats and k in facts.stats.get("keys", {})}
+    if keys:
+        out["action_statistics"] = {"blocks": keys, "names": _channel_names(facts, keys)}
+    return out
+
+
+def _channel_names(facts: CardFacts, keys: Mapping[str, Any]) -> dict[str, list[str]]:
+    layouts = {"action": facts.conventions.get("actions", {}).get("action", {}).get("layout")}
+    names = {}
+    for k, s in keys.items():
+        layout = layouts.get(k)
+        if layout and len(layout) == len(s["mean"]):
+            names[k] = list(layout)
+    return names
+
+
+# --- formatting ----------------------------------------------------------------------------------------------------
+
+
+def _pct(n: float, total: float) -> str:
+    return f"{100.0 * n / total:.1f}%"
+
+
+def _num(x: float | None) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    x = float(x)
+    return "0" if x == 0 else f"{x:.4g}"
+
+
+def _cell(text: Any) -> str:
+    """A markdown table cell: pipes escaped, newlines flattened."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _row(cells: Iterable[Any]) -> str:
+    return "| " + " | ".join(_cell(c) for c in cells) + " |"
+
+
+def _table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
+    return [_row(header), "|" + "---|" * len(header), *(_row(r) for r in rows)]
+
+
+def _counts(counter: Mapping[Any, int], sep: str = " ") -> str:
+    return ", ".join(f"{k}{sep}{v}" for k, v in counter.items())
+
+
+def _split_counts(counts: Mapping[str, int]) -> str:
+    order = [*SPLIT_ORDER, *sorted(set(counts) - set(SPLIT_ORDER))]
+    return ", ".join(f"{k} {counts[k]}" for k in order if k in counts)
+
+
+def _range(values: Sequence[float | None], fmt: Any = None) -> str:
+    fmt = fmt or _num
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return "-"
+    lo, hi = min(vals), max(vals)
+    return fmt(lo) if lo == hi else f"{fmt(lo)} .. {fmt(hi)}"
+
+
+def _sorted_counts(values: Iterable[Any]) -> dict[Any, int]:
+    c = Counter(values)
+    return dict(sorted(c.items(), key=lambda kv: (-kv[1], str(kv[0]))))
+
+
+# --- sections --------------------------------------------------------------------------------------------------------
+
+
+def _overview(f: CardFacts) -> list[str]:
+    s = f.summary
+    exported = [e for e in f.episodes if e.split]
+    split_counts = f.splits.get("counts", {})
+    lines = [
+        f"# {f.dataset} {f.version}: dataset card",
+        "",
+        f"{f.dataset} {f.version} was built from {s.get('episodes', len(f.report_episodes))} raw episodes: "
+        f"{s.get('ok', 0)} ok, {s.get('flagged', 0)} flagged for review and {s.get('rejected', 0)} rejected. "
+        f"{len(exported)} episodes are exported ({_split_counts(split_counts)}).",
+    ]
+    held = [e for e in f.episodes if not e.split]
+    if held:
+        lines.append(
+            f"{len(held)} processed episode(s) are not exported ({_counts(_sorted_counts(e.status for e in held))}): "
+            "a flagged episode is exported once `reviews.jsonl` accepts it."
+        )
+    rej = rejections(f)
+    if rej:
+        n_rej = sum(e["status"] == Status.REJECTED.value for e in f.report_episodes)
+        lines.append(
+            f"Checks that rejected the {n_rej} rejected episodes (episodes per check; an episode can fail several): "
+            f"{_counts(rej)}. Every reason is in report.json."
+        )
+    if f.episodes:
+        steps = [e.steps for e in f.episodes]
+        rates = sorted({e.control_hz for e in f.episodes})
+        rate_text = f"{_num(rates[0])} Hz" if len(rates) == 1 else "rates " + ", ".join(f"{_num(r)} Hz" for r in rates)
+        seconds = sum(e.steps / e.control_hz for e in f.episodes)
+        lines.append(
+            f"The {len(steps)} processed episodes hold {sum(steps)} control steps ({seconds:.1f} s) at {rate_text}, "
+            f"{min(steps)} to {max(steps)} steps each (median {_num(float(np.median(steps)))})"
+            + (f"; the exported ones hold {sum(e.steps for e in exported)} steps." if exported else ".")
+        )
+        succ = [e.success for e in f.episodes if e.success is not None]
+        if succ:
+            lines.append(
+                f"The metadata marks {sum(bool(x) for x in succ)} of {len(succ)} processed episodes successful."
+            )
+    else:
+        lines.append("No episode survived validation, so nothing is processed or exported.")
+    links = [
+        n for n in ("report.json", "splits.json", "stats.json", "conventions.json", "modality_spec.md", "tasks.md")
+    ]
+    shipped = [n for n in links if n == "report.json" or n in f.export_files]
+    lines += ["", "Files beside this card: " + ", ".join(f"[{n}]({n})" for n in shipped) + "."]
+    return lines
+
+
+def _robots(f: CardFacts) -> list[str]:
+    lines = ["## Robots and rigs", ""]
+    if not f.episodes:
+        return [*lines, "No processed episode names a robot or rig."]
+    robots: dict[tuple[Any, ...], list[EpisodeFacts]] = {}
+    for e in f.episodes:
+        key = (e.robot, e.urdf.get("urdf"), e.urdf.get("ee_frame"), e.urdf.get("urdf_sha256"))
+        robots.setdefault(key, []).append(e)
+    rows = []
+    for (robot, urdf, ee, sha), eps in sorted(robots.items(), key=lambda kv: tuple(str(x) for x in kv[0])):
+        name = Path(str(urdf)).name
+        shipped = f"robots/{name}" if f"robots/{name}" in f.robot_files else "not shipped"
+        rows.append([robot, urdf, ee, str(sha)[:12], len(eps), shipped])
+    lines += _table(["robot", "URDF", "ee frame", "URDF sha256", "episodes", "in this export"], rows)
+    lines.append("")
+    rigs: dict[str, list[EpisodeFacts]] = {}
+    for e in f.episodes:
+        rigs.setdefault(e.rig_id or "?", []).append(e)
+    rows = []
+    for rig, eps in sorted(rigs.items()):
+        seen = Counter(m for e in eps for m in e.modalities)
+        mods = ", ".join(
+            m if seen[m] == len(eps) else f"{m} ({seen[m]} of {len(eps)})" for m in f.modality_names if seen[m]
+        )
+        operators = ", ".join(sorted({str(e.operator_id) for e in eps}))
+        robots_of = ", ".join(sorted({str(e.robot) for e in eps}))
+        rows.append([rig, robots_of, len(eps), sum(bool(e.split) for e in eps), operators, mods])
+    lines += _table(["rig", "robot", "episodes", "exported", "operators", "modalities recorded"], rows)
+    return lines
+
+
+def _tasks(f: CardFacts) -> list[str]:
+    lines = ["## Tasks", ""]
+    if not f.episodes:
+        return [*lines, "No processed episode, so no task."]
+    tasks: dict[str, list[EpisodeFacts]] = {}
+    for e in f.episodes:
+        tasks.setdefault(e.task_id or "?", []).append(e)
+    rows = []
+    for task, eps in sorted(tasks.items()):
+        variants = _counts(_sorted_counts(e.task_variant or "-" for e in eps))
+        templates = _counts(_sorted_counts(e.template_id or "-" for e in eps))
+        succ = [e.success for e in eps if e.success is not None]
+        success = f"{sum(bool(x) for x in succ)} of {len(succ)}" if succ else "-"
+        rows.append([task, len(eps), sum(bool(e.split) for e in eps), variants, templates, success])
+    lines += _table(["task", "episodes", "exported", "variants", "instruction templates", "successful"], rows)
+    lines += [
+        "",
+        "Task x modality: the share of each task's processed episodes that record each modality.",
+        "",
+    ]
+    rows = []
+    for task, eps in sorted(tasks.items()):
+        seen = Counter(m for e in eps for m in e.modalities)
+        rows.append([task, len(eps), *(_pct(seen[m], len(eps)) for m in f.modality_names)])
+    lines += _table(["task", "episodes", *f.modality_names], rows)
+    if "tasks.md" in f.export_files:
+        lines += ["", "Each task's templates and required and optional modalities: [tasks.md](tasks.md)."]
+    return lines
+
+
+def _modality_quality(f: CardFacts, name: str, eps: list[EpisodeFacts]) -> str:
+    notes = []
+    valid = [e.valid_fraction[name] for e in eps if name in e.valid_fraction]
+    if valid:
+        notes.append(
+            f"fresh aligned sample at {100 * float(np.mean(valid)):.1f}% of steps "
+            f"(lowest episode {100 * min(valid):.1f}%)"
+        )
+    depth = [e.depth[name] for e in eps if name in e.depth]
+    if depth:
+        means = [d.mean for d in depth]
+        poor = sum(d.mean < f.completion_floor for d in depth)
+        frames, below = sum(d.frames for d in depth), sum(d.frames_below for d in depth)
+        floor = f"{100 * f.completion_floor:g}%"
+        notes.append(
+            f"completion (pixels with a return) per episode {100 * min(means):.1f}% to {100 * max(means):.1f}% "
+            f"(median {100 * float(np.median(means)):.1f}%), lowest step {100 * min(d.lowest for d in depth):.1f}%; "
+            f"episode mean below {floor} in {poor} of {len(depth)} episodes ({_pct(poor, len(depth))}); "
+            f"{below} of {frames} steps ({_pct(below, frames)}) below {floor}"
+        )
+    return "; ".join(notes) or "-"
+
+
+def _availability(f: CardFacts) -> list[str]:
+    lines = ["## Modality availability", ""]
+    if not f.episodes:
+        return [*lines, "No processed episode, so no modality is available."]
+    n = len(f.episodes)
+    matrix = availability_of({e.episode_id: e.modalities for e in f.episodes}, f.modality_names)
+    lines += [
+        f"The {n} processed episodes record {len(matrix)} modality combination(s); x = recorded. A modality an "
+        "episode lacks is zeros in the export with its `modality_mask` entry False.",
+        "",
+    ]
+    header = ["episodes", "% of episodes", *f.modality_names]
+    rows = [
+        [row["episodes"], f"{row['percent']:.1f}%", *("x" if m in row["modalities"] else "" for m in f.modality_names)]
+        for row in matrix.values()
+    ]
+    lines += [*_table(header, rows), ""]
+    rows = []
+    for m in f.modality_names:
+        eps = [e for e in f.episodes if m in e.modalities]
+        rows.append([m, len(eps), _pct(len(eps), n), _modality_quality(f, m, eps) if eps else "never recorded"])
+    lines += _table(["modality", "episodes", "present", "quality (computed from the processed files)"], rows)
+    return lines
+
+
+def _splits(f: CardFacts) -> list[str]:
+    s = f.splits
+    fractions = "/".join(_num(x) for x in s.get("fractions", []))
+    keys = ", ".join(s.get("grouping_keys", [])) or "none"
+    counts = s.get("counts", {})
+    lines = [
+        "## Splits",
+        "",
+        f"Method {s.get('method', '?')}: train/val/test fractions {fractions} per stratum (task variant x modality "
+        f"combination), grouping keys {keys}; {_split_counts(counts)} episodes.",
+        "",
+    ]
+    small = {x["stratum"]: x for x in s.get("small_strata", [])}
+    rows = []
+    for label, c in s.get("strata", {}).items():
+        total = sum(c.values())
+        rows.append(
+            [label, c.get("train", 0), c.get("val", 0), c.get("test", 0), total, small.get(label, {}).get("reason", "")]
+        )
+    lines += _table(["stratum", "train", "val", "test", "total", "too small for every split"], rows)
+    if small:
+        lines += ["", f"{len(small)} of {len(s.get('strata', {}))} strata are balanced together in one pool."]
+    if s.get("warnings"):
+        lines += ["", *(f"- {w}" for w in s["warnings"])]
+    return lines
+
+
+def _normalised(key: str, mask: Sequence[bool], f: CardFacts) -> str:
+    n, on = len(mask), sum(bool(m) for m in mask)
+    if on == n:
+        return f"all {n}"
+    layout = list(CHANNEL_NAMES.get(key, ()))
+    names = layout if len(layout) == n else [key] if n == 1 else [f"{key}[{i}]" for i in range(n)]
+    off = [names[i] for i, m in enumerate(mask) if not m]
+    return f"{on} of {n} (not {', '.join(off)})"
+
+
+def _statistics(f: CardFacts) -> list[str]:
+    lines = ["## Normalization statistics", ""]
+    st = f.stats
+    if st is None:
+        return [*lines, "No episode is in the train split, so the build wrote no stats.json."]
+    lines += [
+        f"[stats.json](stats.json): the {st.get('split', 'train')} split, {st.get('num_trajectories')} trajectories, "
+        f"{st.get('num_transitions')} transitions; quantiles by {st.get('quantile_method')} within "
+        f"{_num(100 * float(st.get('quantile_relative_accuracy', 0)))}% relative, images by "
+        f"{st.get('image_quantile_method')}. Ranges are over a key's dimensions; `normalised` lists the channels "
+        "the mask normalises.",
+        "",
+    ]
+    rows = []
+    for key, s in st.get("keys", {}).items():
+        dims = len(s.get("mean", []))
+        count = _range(s.get("count", []), lambda x: str(int(x)))
+        mask = _normalised(key, s.get("mask", [True] * dims), f)
+        q01 = _num(min((v for v in s.get("q01", []) if v is not None), default=None))
+        q99 = _num(max((v for v in s.get("q99", []) if v is not None), default=None))
+        rows.append([key, s.get("kind", "vector"), dims, count, _range(s["mean"]), _range(s["std"]), q01, q99, mask])
+    lines += _table(["key", "kind", "dims", "count", "mean", "std", "min q01", "max q99", "normalised"], rows)
+    other = [x for x in f.stats_files if x != "stats.json"]
+    if other:
+        lines += ["", "The same statistics in Octo's and LeRobot's forms: " + ", ".join(f"`{x}`" for x in other) + "."]
+    return lines
+
+
+def _checks(f: CardFacts) -> list[str]:
+    lines = ["## Consistency checks", ""]
+    outcomes = check_outcomes(f)
+    n = len(f.episodes)
+    if not outcomes:
+        return [*lines, "No processed episode carries a flagging check."]
+    flagged = sum(e.status == Status.FLAGGED.value for e in f.episodes)
+    lines += [
+        f"{flagged} of {n} processed episodes ({_pct(flagged, n)}) are flagged. Per check (severity flag), over the "
+        "processed episodes that carry it: measured = the check produced a value.",
+        "",
+    ]
+    rows = [
+        [
+            k,
+            o["episodes"],
+            o["measured"],
+            o["flagged"],
+            _pct(o["flagged"], o["episodes"]),
+            _range(o["thresholds"]),
+            CHECK_UNITS.get(k.split(".")[0], "-"),
+        ]
+        for k, o in outcomes.items()
+    ]
+    lines += [*_table(["check", "episodes", "measured", "flagged", "flag rate", "threshold", "unit"], rows), ""]
+    lags, steps = lag_values_ms(f), lag_steps(f)
+    if lags:
+        lines += [
+            "Lag distributions (ms; camera_action_lag is the camera's own delay, force_contact_lag the force "
+            "onset behind finger contact):",
+            "",
+        ]
+        rows = []
+        for k, vals in lags.items():
+            o = outcomes[k]
+            limit = f"{_num(1000 * max(o['thresholds']))}" if o["thresholds"] else "-"
+            why = unmeasured_reasons(f, k)
+            if vals:
+                a = np.asarray(vals)
+                cells = [_num(float(np.median(a))), _num(float(np.percentile(a, 90))), _num(float(np.max(np.abs(a))))]
+            else:
+                cells = ["-", "-", "-"]
+            rows.append(
+                [
+                    k,
+                    f"{len(vals)} of {o['episodes']}",
+                    *cells,
+                    limit,
+                    _counts(steps.get(k, {}), ": ") or "-",
+                    _counts(why, ": ") or "-",
+                ]
+            )
+        header = [
+            "check",
+            "measured",
+            "median",
+            "p90",
+            "max abs",
+            "limit abs",
+            "lag in control steps: episodes",
+            "not measured",
+        ]
+        lines += _table(header, rows)
+    return lines
+
+
+def _language(f: CardFacts) -> list[str]:
+    lang = f.language
+    n = int(lang.get("episodes", 0))
+    lines = ["## Language", ""]
+    if not n:
+        return [*lines, "No processed episode carries a language record."]
+
+    def steps_cov(attr: str) -> str:
+        vals = [getattr(e, attr) for e in f.episodes if getattr(e, attr) is not None]
+        return f"{100 * float(np.mean(vals)):.1f}% of steps on average" if vals else "-"
+
+    instr = check_outcomes(f).get(Check.INSTRUCTION.value)
+    instr_flags = f"{instr['flagged']} flagged by the instruction check" if instr else "no instruction check"
+    oov = lang.get("out_of_vocabulary", {})
+    rows = [
+        [
+            "1: instruction",
+            lang.get("with_instruction", 0),
+            _pct(lang.get("with_instruction", 0), n),
+            "-",
+            instr_flags,
+        ],
+        [
+            "2: narration",
+            lang.get("with_narrations", 0),
+            _pct(lang.get("with_narrations", 0), n),
+            steps_cov("narration_coverage"),
+            f"{lang.get('multi_annotator', 0)} with several annotators, {len(lang.get('low_agreement', []))} with low "
+            f"agreement, {len(oov)} out-of-vocabulary narration(s) in {sum(oov.values())} place(s)",
+        ],
+        [
+            "3: caption",
+            lang.get("with_captions", 0),
+            _pct(lang.get("with_captions", 0), n),
+            steps_cov("caption_coverage"),
+            "-",
+        ],
+    ]
+    lines += [f"Coverage over the {n} episodes with a language record:", ""]
+    lines += [*_table(["tier", "episodes", "share", "steps covered", "notes"], rows), ""]
+    shares = lang.get("template_shares", {})
+    if shares:
+        rows = [
+            [task, tid, v["count"], _pct(v["share"], 1), _pct(v["expected"], 1), "yes" if v["skewed"] else "no"]
+            for task, per in sorted(shares.items())
+            for tid, v in sorted(per.items())
+        ]
+        lines += ["Instruction templates used per task:", ""]
+        lines += _table(["task", "template", "episodes", "share", "expected", "skewed"], rows)
+    if lang.get("low_agreement"):
+        lines += ["", "Low narration agreement: " + ", ".join(lang["low_agreement"]) + "."]
+    return lines
+
+
+def _conventions(f: CardFacts) -> list[str]:
+    c = f.conventions
+    lines = ["## Conventions", ""]
+    units = c.get("units", {})
+    if units:
+        lines.append("- Units: " + ", ".join(f"{k} {v}" for k, v in units.items()) + ".")
+    if "control_hz" in c:
+        lines.append(f"- Control rate: {_num(c['control_hz'])} Hz; every stream is aligned to this timeline.")
+    if "quaternion_order" in c:
+        lines.append(f"- Quaternion order: {c['quaternion_order']}.")
+    for k, v in c.get("frames", {}).items():
+        lines.append(f"- Frame `{k}`: {v}.")
+    state = c.get("state")
+    if state:
+        lines.append(f"- `{state['key']}` = [{', '.join(state['layout'])}]: {state['meaning']}.")
+    for key, a in c.get("actions", {}).items():
+        parts = [f"{a.get('kind')} in {a.get('space')} space"]
+        if a.get("layout"):
+            parts.append("[" + ", ".join(a["layout"]) + "]")
+        if a.get("units"):
+            parts.append(f"in {a['units']}")
+        text = f"- `{key}`: " + ", ".join(parts) + "."
+        for label, field in (
+            ("Translation", "translation"),
+            ("Rotation delta", "rotation"),
+            ("Source", "source"),
+            ("Last step", "last_step"),
+        ):
+            if a.get(field):
+                text += f" {label}: {a[field]}."
+        g = a.get("gripper")
+        if g:
+            rng = "-".join(_num(x) for x in g.get("range", []))
+            text += f" Gripper (index {g.get('index')}): {g.get('kind')}, range {rng}, {g.get('polarity')}."
+        lines.append(text)
+    if c.get("images"):
+        lines.append("- Images: " + ", ".join(f"{k} {v}" for k, v in c["images"].items()) + ".")
+    if c.get("depth"):
+        lines.append("- Depth: " + ", ".join(f"{k} {v}" for k, v in c["depth"].items()) + ".")
+    lines += ["", f"Machine-readable: [conventions.json](conventions.json) (version {c.get('conventions_version')})."]
+    return lines
+
+
+def _calibration(f: CardFacts) -> list[str]:
+    lines = ["## Calibration", ""]
+    if not f.episodes:
+        return [*lines, "No processed episode used a calibration."]
+    used: dict[tuple[str, ...], list[EpisodeFacts]] = {}
+    for e in f.episodes:
+        c = e.calibration
+        key = tuple(
+            str(c.get(k, "?")) for k in ("rig_id", "calibration_id", "revision", "valid_from", "file", "sha256")
+        )
+        used.setdefault(key, []).append(e)
+    rows = []
+    for (rig, cid, rev, valid_from, file, sha), eps in sorted(used.items()):
+        rel = f"calibration/{rig}/{file}"
+        rows.append(
+            [rig, cid, rev, valid_from, sha[:12], len(eps), rel if rel in f.calibration_files else "not shipped"]
+        )
+    lines += _table(["rig", "calibration id", "revision", "valid from", "sha256", "episodes", "in this export"], rows)
+    return lines
+
+
+def _loading(f: CardFacts) -> list[str]:
+    sn = f.snippets
+    return [
+        "## Loading",
+        "",
+        "Run `python load_example.py` inside this folder (offline); these parts are quoted from "
+        "[load_example.py](load_example.py).",
+        "",
+        "```python",
+        sn["preamble"],
+        "",
+        "",
+        sn["normalize"],
+        "```",
+        "",
+        "With tfds (RLDS):",
+        "",
+        "```python",
+        sn["with_tfds"],
+        "```",
+        "",
+        "With h5py:",
+        "",
+        "```python",
+        sn["with_h5py"],
+        "```",
+    ]
+
+
+_PLOT_TITLES = {
+    "episode_length": "Episode length",
+    "lag_per_check": "Lag per check",
+    "flag_rate_per_task": "Flag rate per task",
+    "action_statistics": "Action statistics",
+}
+
+
+def _plots(f: CardFacts) -> list[str]:
+    available = plot_inputs(f)
+    lines = ["## Plots", ""]
+    for name, rel in PLOT_FILES.items():
+        if name in available:
+            lines.append(f"- [{_PLOT_TITLES[name]}]({rel})")
+    return lines if len(lines) > 2 else [*lines, "No data to plot."]
+
+
+def _notes(f: CardFacts) -> list[str]:
+    lines = ["## Build notes", ""]
+    return [*lines, *(f"- {n}" for n in f.notes)] if f.notes else [*lines, "The build left no notes."]
+
+
+SECTIONS = (
+    _overview,
+    _robots,
+    _tasks,
+    _availability,
+    _splits,
+    _statistics,
+    _checks,
+    _language,
+    _conventions,
+    _calibration,
+    _loading,
+    _plots,
+    _notes,
+)
+
+
+def card_markdown(facts: CardFacts) -> str:
+    """The dataset card: every number computed from ``facts``; the same facts give the same bytes."""
+    lines: list[str] = []
+    for section in SECTIONS:
+        lines += [*section(facts), ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def write_plots(facts: CardFacts, export_dir: Path) -> dict[str, Path]:
+    """Write every plot that has data under ``export_dir`` (paths as in ``PLOT_FILES``); returns name -> path."""
+    writers = {
+        "episode_length": plots.episode_lengths,
+        "lag_per_check": plots.lag_per_check,
+        "flag_rate_per_task": plots.flag_rate_per_task,
+        "action_statistics": plots.action_statistics,
+    }
+    return {
+        name: writers[name](out=Path(export_dir) / PLOT_FILES[name], **kwargs)
+        for name, kwargs in plot_inputs(facts).items()
+    }
+
+
+def write_card(facts: CardFacts, export_dir: Path) -> Path:
+    """Write the plots and ``dataset_card.md`` into the export folder (each atomically); returns the card's path."""
+    write_plots(facts, export_dir)
+    path = Path(export_dir) / CARD_FILE
+    write_bytes_atomic(path, card_markdown(facts).encode("utf-8"))
+    return path
