@@ -81,3 +81,4 @@ runner:
   kind: processes                # Prefect's process pool (h5py serialises threads on one lock); or threads
   max_workers: 2                 # task runs at once; also the export's and RLDS writer's worker processes
   episodes_per_task: 1           # episodes one task run carries through every per-episode stage
+  isolate: true                  # RLDS writer and verify loaders in their own processes (TF/torch leave with them)

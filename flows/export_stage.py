@@ -233,9 +233,10 @@ def export_rlds(
         from tasks.rlds.spec import spec_from_modalities
 
         spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
-        # in a process of its own: tensorflow (~600 MB) never loads into the build process
+        # isolated: in a process of its own, so tensorflow (~600 MB) never loads into the build process
         export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level"})
-        out = in_subprocess(_write_rlds, staging, d, spec, ctx.cfg.runner.max_workers, export)
+        args = (staging, d, spec, ctx.cfg.runner.max_workers, export)
+        out = in_subprocess(_write_rlds, *args) if ctx.cfg.runner.isolate else _write_rlds(*args)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
 
@@ -282,7 +283,7 @@ def verify(
             rlds_dir=rlds_dir if rlds_dir.is_dir() else None,
             max_episodes=ctx.cfg.export.verify_max_episodes,
             frame_stride=ctx.cfg.export.verify_frame_stride,
-            workers=2 if ctx.cfg.export.verify_side_by_side else 1,
+            workers=(2 if ctx.cfg.export.verify_side_by_side else 1) if ctx.cfg.runner.isolate else 0,
         )
         result = json.loads(json.dumps(result).replace(str(staging), "<export>"))
         write_json_atomic(d / "verify.json", result)

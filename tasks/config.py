@@ -184,6 +184,11 @@ class RunnerConfig(_Strict):
     episodes_per_task: int = Field(
         1, ge=1, description="episodes one task run carries through every per-episode stage (batches for Dask)"
     )
+    isolate: bool = Field(
+        True,
+        description="the RLDS writer and the verify loaders in processes of their own, so tensorflow and torch "
+        "never load into the build process; false runs them in it (one interpreter serving many small builds)",
+    )
 
 
 class PipelineConfig(_Strict):

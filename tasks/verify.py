@@ -352,8 +352,8 @@ def verify_export(
     args = (list(targets), max_episodes, frame_stride)
     if workers == 1:
         per_loader = [in_subprocess(_verify_loader, job, *args) for job in jobs]
-    else:
-        per_loader = list(bounded_map(_verify_loader, jobs, workers=max(workers, 1), args=args))
+    else:  # 0: both here (bounded_map runs in this process below 2 workers)
+        per_loader = list(bounded_map(_verify_loader, jobs, workers=workers, args=args))
     results = [r for rs in per_loader for r in rs]
     return {
         "passed": all(r["passed"] for r in results),

@@ -15,6 +15,26 @@ from flows.prefect_env import configure  # noqa: E402
 
 configure()
 
+def _test_pipeline() -> Path:
+    """conf/pipeline.yaml for the many small builds of the suite: threads, and TF/torch in this process.
+
+    Spawning workers and importing tensorflow afresh for every 14-episode build would cost more than
+    the builds; the build that checks the shipped defaults (processes, isolation) uses conf/ itself.
+    """
+    import yaml
+
+    from tasks.paths import DEFAULT_PIPELINE
+
+    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg["runner"] = {**cfg["runner"], "kind": "threads", "isolate": False}
+    path = Path(tempfile.mkdtemp(prefix="databuild-test-conf-")) / "pipeline.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+#: The suite's pipeline.yaml (see ``_test_pipeline``); only pipeline.yaml: everything else from conf/.
+TEST_PIPELINE = _test_pipeline()
+
 # shared/ sits beside the checkout (here and in CI); DATABUILD_SHARED points elsewhere.
 SHARED = Path(os.environ.get("DATABUILD_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 REFERENCE = SHARED / "data" / "reference-rig-sample"

@@ -17,10 +17,11 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import TEST_PIPELINE
 
 from flows.build import run_build
 from tasks.modality_spec import load_modality_spec
-from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE, PROJECT_ROOT
+from tasks.paths import CONF_ROOT, PROJECT_ROOT
 from tasks.resize import resize_frames
 from tasks.vocab import ModalityKind
 
@@ -44,7 +45,7 @@ def world(tmp_path_factory, prefect_harness) -> dict:
         shutil.copy2(p, dest)
     conf = root / "conf"
     conf.mkdir()
-    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg = yaml.safe_load(TEST_PIPELINE.read_text())
     cfg["export"]["hdf5_layouts"] = ["contract", "robomimic", "act"]
     (conf / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
     out = root / "out"

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import html
 import json
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -12,6 +14,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import TEST_PIPELINE
 
 from flows.build import run_build
 from tasks.paths import DEFAULT_PIPELINE
@@ -144,7 +147,7 @@ def test_second_build_recomputes_nothing_per_episode(sim: Path, first: dict, tmp
 
 def test_threshold_edit_reruns_validation_not_reading(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
-    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg = yaml.safe_load(TEST_PIPELINE.read_text())
     cfg["validation"]["max_gap_periods"] = 4.5
     conf = tmp_path / "conf"  # only pipeline.yaml: the spec and robots come from the project's conf/
     conf.mkdir()
@@ -171,7 +174,7 @@ def test_new_calibration_revision_reruns_only_that_rig(sim: Path, first: dict, t
         cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
 
     calib, data = _new_revision(sim, tmp_path, "rig-a", shift_clock)
-    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     first_eps = _by_id(first["report"])
     reached_align = {s for s, e in first_eps.items() if "align" in e["stages"]}
@@ -202,7 +205,7 @@ def test_adding_one_episode_computes_only_it(sim: Path, first: dict, tmp_path: P
     write_raw_episode(
         src.with_name(f"{new_id}.h5"), replace(ep, episode_id=new_id, metadata={**ep.metadata, "episode_id": new_id})
     )
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     for stage in PER_EPISODE:
         assert _counts(rep, stage)[0] == 1, stage
     assert _by_id(rep)[new_id]["status"] == "ok"
@@ -238,7 +241,7 @@ def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_p
         return real_align(rec, ctx, memo)
 
     monkeypatch.setattr(episode_stages, "align", flaky)
-    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg = yaml.safe_load(TEST_PIPELINE.read_text())
     cfg["runner"] = {"kind": "threads", "max_workers": 2, "episodes_per_task": 3}  # in this process: patched
     conf = tmp_path / "conf"
     conf.mkdir()
@@ -318,7 +321,7 @@ def test_kinematics_provenance_metadata_and_conventions(first: dict):
 def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
     calib, _ = _new_revision(sim, tmp_path, "rig-b", lambda d: d["robot"].update(ee_frame="panda_tool"))
-    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     by = _by_id(rep)
     rig_b = [
@@ -341,7 +344,7 @@ def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, firs
         data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
 
     calib, data = _new_revision(sim, tmp_path, "rig-a", nudge_camera)
-    rep = run_build(sim / "raw", calib, out, DEFAULT_PIPELINE)
+    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     by = _by_id(rep)
     reached = [s for s, e in by.items() if "process" in e["stages"]]
@@ -356,7 +359,7 @@ def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, firs
 
 
 def test_reference_rig_builds_ok(reference_rig: Path, tmp_path: Path, prefect_harness):
-    rep = run_build(reference_rig / "raw", reference_rig / "calib", tmp_path / "out", DEFAULT_PIPELINE)
+    rep = run_build(reference_rig / "raw", reference_rig / "calib", tmp_path / "out", TEST_PIPELINE)
     assert {e["episode_id"]: e["status"] for e in rep["episodes"]} == {"ref7-e0002": "ok", "ref7-e0016": "ok"}
     export = tmp_path / "out" / "export" / rep["dataset"] / rep["version"]
     assert sorted(p.name for p in (export / "hdf5").rglob("*.h5")) == ["ref7-e0002.h5", "ref7-e0016.h5"]
@@ -429,7 +432,7 @@ def test_review_decisions_apply_without_recomputing(sim: Path, first: dict, tmp_
         json.dumps({"episode_id": ok[0], "decision": "reject", "reviewer": "bo", "note": "operator bumped the table"}),
     ]
     (raw / "reviews.jsonl").write_text("\n".join(lines) + "\n")
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     for stage in PER_EPISODE:
         assert _counts(rep, stage)[0] == 0, stage
     got = _by_id(rep)
@@ -449,7 +452,7 @@ def test_review_decisions_apply_without_recomputing(sim: Path, first: dict, tmp_
 
 def test_consistency_threshold_edit_skips_alignment_and_kinematics(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
-    cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
+    cfg = yaml.safe_load(TEST_PIPELINE.read_text())
     cfg["consistency"]["depth_max_error_m"] = 0.05
     conf = tmp_path / "conf"
     conf.mkdir()
@@ -531,7 +534,7 @@ def test_annotation_edit_reruns_only_language_and_what_follows(sim: Path, first:
     rows = [json.loads(x) for x in narr.read_text().splitlines()]
     rows = [{**r, "text": "yeet the block"} if i == 0 else r for i, r in enumerate(rows)]
     narr.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     for stage in ("ingest", "validate", "align", "kinematics", "consistency"):
         assert _counts(rep, stage)[0] == 0, stage
     assert _counts(rep, "language")[0] == 1 and _counts(rep, "process")[0] == 1
@@ -549,7 +552,7 @@ def test_episode_without_annotations_exports_empty_language_with_a_false_mask(si
     eid = next(s for s, v in labels.items() if not v["faults"] and _by_id(first["report"])[s]["status"] == "ok")
     for kind in ("narrations", "captions"):
         (raw / "annotations" / kind / f"{eid}.jsonl").unlink()
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     got = _by_id(rep)[eid]
     assert got["status"] == "ok" and got["language"]["narrations"]["file"] is None
     export = out / "export" / rep["dataset"] / rep["version"] / "hdf5" / got["split"] / f"{eid}.h5"
@@ -578,7 +581,7 @@ def test_instruction_checked_against_the_task_catalogue(sim: Path, first: dict, 
             ep = replace(ep, metadata={k: v for k, v in ep.metadata.items() if k != "template_id"})
         src.unlink()
         write_raw_episode(src, ep)
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     bad = _by_id(rep)[unfilled]
     assert bad["status"] == "flagged" and not bad["checks"]["instruction"]["passed"]
     assert any(r.startswith("instruction: unfilled placeholder(s) ['{object}']") for r in bad["reasons"])
@@ -622,7 +625,7 @@ def test_task_missing_a_required_modality_is_rejected(sim: Path, first: dict, tm
     ep = read_raw_episode(src)
     src.unlink()
     write_raw_episode(src, replace(ep, metadata={**ep.metadata, "task_id": "scoop_into_container"}))  # needs a wrist
-    rep = run_build(raw, sim / "calib", out, DEFAULT_PIPELINE)
+    rep = run_build(raw, sim / "calib", out, TEST_PIPELINE)
     got = _by_id(rep)[eid]
     assert got["status"] == "rejected" and got["split"] is None
     assert got["reasons"][-1] == (
@@ -667,3 +670,58 @@ def test_rlds_export_carries_the_same_steps_and_language_as_hdf5(first: dict):
         np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), actions)
         assert steps[0]["is_first"] and steps[-1]["is_last"] and not any(s["is_last"] for s in steps[:-1])
         assert eid in ids
+
+
+def test_export_shows_what_is_in_it_and_what_is_wrong(first: dict):
+    """Card, plots, review page and a preview sheet per flagged episode ship with the export (issue 7)."""
+    from tasks.dataset_card import PLOT_FILES, availability
+    from tasks.reviews import review_line
+
+    rep = first["report"]
+    export = first_export(first, rep)
+    flagged = sorted(e["episode_id"] for e in rep["episodes"] if e["status"] == "flagged")
+    assert flagged  # every soft fault is simulated: some episodes are flagged
+    assert rep["card"]["files"] == ["dataset_card.md", "review.html", *PLOT_FILES.values()]
+    for rel in rep["card"]["files"]:
+        assert (export / rel).stat().st_size > 0, rel
+    for eid in flagged:
+        sheet = export / "previews" / eid / "sheet.png"
+        assert sheet.stat().st_size > 0, eid
+    assert rep["stages"]["preview"]["computed"] == len(flagged)
+    page = (export / "review.html").read_text()
+    for eid in flagged:
+        assert eid in page and f"previews/{eid}/sheet.png" in page
+        for decision in ("accept", "reject"):
+            line = review_line(eid, decision)
+            assert html.escape(line, quote=False) in page or html.escape(line) in page, (eid, decision)
+    # the card's availability matrix, against the processed files read here
+    processed = {p.stem: p for p in (first["out"] / "processed").glob("*.h5")}
+    card = (export / "dataset_card.md").read_text()
+    counts: dict[tuple[str, ...], int] = {}
+    for p in processed.values():
+        with h5py.File(p, "r") as f:
+            names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["modality_mask"].attrs["names"]]
+            present = tuple(n for n, m in zip(names, f["modality_mask"][()], strict=True) if m)
+        counts[present] = counts.get(present, 0) + 1
+    got = {tuple(v["modalities"]): v["episodes"] for v in availability(processed).values()}
+    assert got == counts and sum(counts.values()) == len(processed)
+    assert "## Modality availability" in card
+
+
+def test_review_page_of_a_real_build_in_headless_chromium(first: dict, tmp_path: Path):
+    """The built export's review.html, rendered by Chromium: every flagged episode is on the page."""
+    import subprocess
+
+    chromium = Path("/usr/bin/chromium")
+    if not chromium.exists():
+        pytest.skip("headless Chromium not found at /usr/bin/chromium: `make browser-deps` installs it")
+    rep = first["report"]
+    page = first_export(first, rep) / "review.html"
+    flags = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync")  # fmt: skip
+    cmd = [str(chromium), *flags, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True).stdout
+    flagged = {e["episode_id"] for e in rep["episodes"] if e["status"] == "flagged"}
+    shown = set(re.findall(r'data-episode-id="([^"]+)"', dom))
+    rejected = {e["episode_id"] for e in rep["episodes"] if e["status"] == "rejected" and e.get("episode_id")}
+    assert flagged and flagged <= shown and shown <= flagged | rejected
