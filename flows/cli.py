@@ -249,7 +249,8 @@ def _render_path(episode: str, root: Path) -> Path | str:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from tasks.render import RenderError, contact_sheet, read_episode, render_video
+    from tasks.episode_view import RenderError, read_episode
+    from tasks.render import contact_sheet, render_video
 
     path = _render_path(args.episode, args.root)
     if isinstance(path, str):

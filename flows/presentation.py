@@ -15,7 +15,7 @@ from typing import Any
 
 from flows.cache import run_cached, stage_key
 from flows.context import BuildContext
-from tasks import dataset_card, render, review_page
+from tasks import card_facts, dataset_card, episode_view, render, review_page
 from tasks.vocab import Stage, Status
 
 SHEET = "sheet.png"
@@ -38,7 +38,7 @@ def preview_sheets(records: list[dict[str, Any]], ctx: BuildContext, staging: Pa
         key = stage_key(Stage.PREVIEW.value, PREVIEW_VERSION, {}, {"process": r["stages"]["process"]["key"]})
 
         def compute(d: Path, processed: Path = processed) -> tuple[dict[str, str], dict[str, Any]]:
-            view = render.read_episode(processed, calib_root=ctx.calib_root)
+            view = episode_view.read_episode(processed, calib_root=ctx.calib_root)
             info = render.contact_sheet(view, d / SHEET)
             return {"sheet": SHEET}, {"width": info["width"], "height": info["height"], "notes": list(view.notes)}
 
@@ -68,10 +68,10 @@ def card_and_review_page(
         for r in records
         if r["status"] != Status.REJECTED.value and r.get("paths", {}).get("processed")
     }
-    facts = dataset_card.card_facts(report, processed, staging)
+    facts = card_facts.card_facts(report, processed, staging)
     card = dataset_card.write_card(facts, staging)
     plots = [
-        (name.replace("_", " "), rel) for name, rel in dataset_card.PLOT_FILES.items() if (staging / rel).is_file()
+        (name.replace("_", " "), rel) for name, rel in card_facts.PLOT_FILES.items() if (staging / rel).is_file()
     ]
     review_page.write_review_page(
         staging / "review.html",
@@ -86,7 +86,7 @@ def card_and_review_page(
 
 def card_summary(export_dir: Path) -> str | None:
     """The card's opening: its title and first section (what the dataset is), or None without a card."""
-    path = export_dir / dataset_card.CARD_FILE
+    path = export_dir / card_facts.CARD_FILE
     if not path.is_file():
         return None
     return "\n## ".join(path.read_text().split("\n## ", 2)[:2]).strip()

@@ -28,16 +28,9 @@ from flows.episode_stages import new_record
 from tasks import language as language_mod
 from tasks import plots
 from tasks.atomic import write_bytes_atomic, write_json_atomic
+from tasks.card_facts import PLOT_FILES, availability, card_facts, load_snippets
 from tasks.conventions import conventions
-from tasks.dataset_card import (
-    PLOT_FILES,
-    availability,
-    card_facts,
-    card_markdown,
-    load_snippets,
-    write_card,
-    write_plots,
-)
+from tasks.dataset_card import card_markdown, write_card, write_plots
 from tasks.load_example import load_example_py
 from tasks.paths import DEFAULT_PIPELINE
 from tasks.report import build_report, modality_spec_markdown, stage_totals
@@ -524,7 +517,7 @@ def test_plot_functions_refuse_empty_data(tmp_path):
 
 
 def test_lag_plot_values_are_the_lag_checks(built):
-    from tasks.dataset_card import plot_inputs
+    from tasks.card_facts import plot_inputs
 
     kept = [e for e in built.report["episodes"] if e["status"] != "rejected"]
     got = plot_inputs(built.facts)["lag_per_check"]

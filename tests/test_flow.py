@@ -674,7 +674,7 @@ def test_rlds_export_carries_the_same_steps_and_language_as_hdf5(first: dict):
 
 def test_export_shows_what_is_in_it_and_what_is_wrong(first: dict):
     """Card, plots, review page and a preview sheet per flagged episode ship with the export (issue 7)."""
-    from tasks.dataset_card import PLOT_FILES, availability
+    from tasks.card_facts import PLOT_FILES, availability
     from tasks.reviews import review_line
 
     rep = first["report"]

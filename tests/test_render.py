@@ -18,18 +18,17 @@ from flows.cli import main
 from flows.context import load_context
 from flows.episode_stages import new_record
 from tasks.check_projection import detect_gripper_markers
+from tasks.episode_view import RenderError, read_episode
 from tasks.export_hdf5 import dataset_shapes, write_export_episode
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
 from tasks.render import (
-    RenderError,
     colorize_depth,
     contact_sheet,
     control_rate_hz,
     depth_range,
     fit_frame,
     panel_layout,
-    read_episode,
     render_frames,
     render_video,
     sheet_steps,
