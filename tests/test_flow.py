@@ -725,3 +725,23 @@ def test_review_page_of_a_real_build_in_headless_chromium(first: dict, tmp_path:
     shown = set(re.findall(r'data-episode-id="([^"]+)"', dom))
     rejected = {e["episode_id"] for e in rep["episodes"] if e["status"] == "rejected" and e.get("episode_id")}
     assert flagged and flagged <= shown and shown <= flagged | rejected
+
+
+def test_build_publishes_prefect_artifacts(first: dict):
+    """The episode-outcome table, the summary and the episode progress are artifacts of the Prefect run."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        keys = ["databuild-episode-outcomes", "databuild-summary", "databuild-episodes"]
+        found = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+    by_key: dict[str, list] = {}
+    for a in found:  # every build of this test session published its own versions of the keys
+        by_key.setdefault(a.key, []).append(a.data if not isinstance(a.data, str) or a.key.endswith("summary")
+                                            else json.loads(a.data))  # fmt: skip
+    assert set(by_key) == set(keys)
+    expect = {e.get("episode_id") or e["file"]: e["status"] for e in first["report"]["episodes"]}
+    tables = [{row["episode_id"]: row["status"] for row in t} for t in by_key["databuild-episode-outcomes"]]
+    assert expect in tables  # the first build's outcome table, one row per episode
+    assert any(f"# {first['report']['dataset']} {first['report']['version']}" in m for m in by_key["databuild-summary"])
+    assert 100.0 in [float(p) for p in by_key["databuild-episodes"]]
