@@ -109,7 +109,8 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
         con.print(f"note: {n}")
     con.print(f"processed episodes: {out_root / 'processed'}")
     con.print(f"export:             {export}")
-    con.print(" " * 20 + "(hdf5/, rlds/, stats.json, splits.json, report.json, review_queue.csv, load_example.py)")
+    con.print(" " * 20 + "(hdf5/, rlds/, stats.json, splits.json, report.json, load_example.py)")
+    con.print(" " * 20 + "read first: dataset_card.md; flagged episodes: review.html (open it in a browser)")
 
 
 def _build(args: argparse.Namespace) -> int:
