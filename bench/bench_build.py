@@ -37,10 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 class _Sampler:
     """Samples the resident memory of this process and of all its descendants every 0.05 s.
 
-    (A short-lived worker, such as the verify stage's on 10 episodes, peaks for a second or two.)
-
-    (``getrusage(RUSAGE_CHILDREN)`` is no use here: a spawned worker's maxrss counts the parent's
-    pages it was forked with.)
+    Often enough for a short-lived worker (the verify stage's on 10 episodes peaks for a second or
+    two). ``getrusage(RUSAGE_CHILDREN)`` is no use here: a spawned worker's maxrss counts the
+    parent's pages it was forked with.
     """
 
     def __init__(self) -> None:

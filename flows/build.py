@@ -117,9 +117,9 @@ def build_dataset(
     log = get_run_logger()
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
     records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
-    batches = _batches(records, ctx.cfg.runner.episodes_per_task)
-    fan_out = episodes_flow.with_options(task_runner=task_runner(ctx.cfg.runner))
     runner = ctx.cfg.runner
+    batches = _batches(records, runner.episodes_per_task)
+    fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
     log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
     settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
     report = assemble_task(settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started)

@@ -102,15 +102,19 @@ def _decoded(ep: RawEpisode) -> RawEpisode:
     return replace(ep, observations=obs)
 
 
-def _raw(rec: Record, ctx: BuildContext, memo: Memo) -> RawEpisode:
+def _raw(rec: Record, ctx: BuildContext, memo: Memo | None) -> RawEpisode:
     """The decoded raw episode: read once per chain (ingest's cache entry holds no copy of it)."""
+    if memo is None:
+        return _decoded(read_raw_episode(ctx.raw_root / rec["file"]))
     if "raw" not in memo:
         memo["raw"] = _decoded(read_raw_episode(ctx.raw_root / rec["file"]))
     return memo["raw"]
 
 
-def _aligned(rec: Record, memo: Memo) -> tuple[Any, dict[str, dict[str, Any]]]:
+def _aligned(rec: Record, memo: Memo | None) -> tuple[Any, dict[str, dict[str, Any]]]:
     """The aligned episode as written to the align stage's cache (read once per chain)."""
+    if memo is None:
+        return read_aligned(Path(rec["paths"]["aligned"]))
     if "aligned" not in memo:
         memo["aligned"] = read_aligned(Path(rec["paths"]["aligned"]))
     return memo["aligned"]
@@ -124,7 +128,6 @@ def ingest(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     """
     if _rejected(rec):
         return rec
-    memo = {} if memo is None else memo
     t0 = time.perf_counter()
     path = ctx.raw_root / rec["file"]
     try:
@@ -198,7 +201,7 @@ def validate(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record
     key = stage_key(Stage.VALIDATE.value, validate_mod.STAGE_VERSION, ctx.cfg.slice("validation"), inputs)
 
     def compute(_: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        raw = _raw(rec, ctx, {} if memo is None else memo)
+        raw = _raw(rec, ctx, memo)
         result = validate_mod.validate(
             raw, ctx.spec, ctx.cfg.validation, cal["clock_offsets"], ft_range=cal["ft_range"]
         )
@@ -246,7 +249,7 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     key = stage_key(Stage.ALIGN.value, align_mod.STAGE_VERSION, ctx.cfg.slice("alignment"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        raw = _raw(rec, ctx, {} if memo is None else memo)
+        raw = _raw(rec, ctx, memo)
         try:
             aligned = align_mod.align(
                 raw,
@@ -295,7 +298,7 @@ def kinematics(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Reco
     key = stage_key(Stage.KINEMATICS.value, derive_mod.STAGE_VERSION, ctx.cfg.slice("kinematics", "features"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        aligned, attrs = _aligned(rec, {} if memo is None else memo)
+        aligned, attrs = _aligned(rec, memo)
         names = attrs.get("joint_positions", {}).get("names")
         try:
             robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
@@ -342,7 +345,7 @@ def consistency(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Rec
     key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        aligned, attrs = _aligned(rec, {} if memo is None else memo)
+        aligned, attrs = _aligned(rec, memo)
         names = attrs.get("joint_positions", {}).get("names")
         urdf = resolve_urdf(ctx.calib_root, ctx.conf_root, calib.robot.urdf)
         robot = kin_mod.load_robot(urdf, calib.robot.ee_frame, tuple(names) if names else None)
@@ -489,7 +492,7 @@ def process(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     eid = rec["episode_id"]
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        aligned, _ = _aligned(rec, {} if memo is None else memo)
+        aligned, _ = _aligned(rec, memo)
         present = {*aligned.observations, *aligned.actions}
         depth = [m.name for m in ctx.spec.of_kind(ModalityKind.DEPTH) if m.name in present]
         extras = {n: {"completion": depth_completion(aligned.observations[n].data)} for n in depth}

@@ -60,7 +60,7 @@ class EpisodeProgress:
             self._bars.stop()
 
     def finished(self, records: Sequence[Record]) -> None:
-        """A batch of episodes came back: each stage's bar advances by the episodes that reached it."""
+        """A batch of episodes came back: every stage's bar advances by it, with its computed/cached counts."""
         self.done += len(records)
         for r in records:
             for s, entry in r.get("stages", {}).items():

@@ -26,7 +26,7 @@ TORCH_MISSING = "torch not installed: pip install -e '.[verify]' (torch==2.13.0)
 SEED = 0  # the tiny policies' weights; fixed so a result never depends on the run
 # Batch keys that are not model inputs (a target's cameras and proprio keys never start with "_").
 MASK, INSTRUCTION, EPISODE, STEP = "_mask", "_instruction", "_episode", "_step"
-#: (B,) bool: the steps whose camera frames the loader decoded and resized (the others carry zeros).
+#: (B,) bool: the steps whose camera frames the loader decoded and resized (a batch's cameras hold those rows only).
 FRAMES = "_frames"
 #: Every k-th step of an episode (and its last) goes through the image path and the forward pass.
 FRAME_STRIDE = 4
