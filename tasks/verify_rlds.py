@@ -107,7 +107,12 @@ def episode_pipeline(
     :func:`tasks.verify.frame_steps`), and for each (camera, height, width) in ``sizes`` the framed
     steps' PNGs decoded and resized, ``(F, height, width, 3)`` uint8 (the only frames decoded).
     """
-    episodes = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder)).take(take)
+    # one shard open at a time: TFDS's default interleave keeps 16 shard readers (and their buffered
+    # episodes) in flight, ~270 MB more at 8+ shards; verification reads in order anyway
+    read = tfds.ReadConfig(interleave_cycle_length=1)
+    episodes = builder.as_dataset(
+        split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read
+    ).take(take)
     stride = tf.constant(max(frame_stride, 1), tf.int32)
 
     def one(episode: dict[str, Any]) -> dict[str, Any]:
