@@ -16,6 +16,8 @@ from flows import dataset_stages, episode_stages
 from flows.context import BuildContext, load_context
 from flows.presentation import card_summary
 from flows.progress import EpisodeProgress, publish_outcomes
+from flows.publish import clean_leftovers
+from tasks.build_lock import BuildLock
 from tasks.config import RunnerConfig
 from tasks.vocab import Check
 
@@ -57,9 +59,13 @@ def episodes_task(recs: list[Record], ctx: BuildContext) -> list[Record]:
 
 
 @task(name="assemble_dataset", **_TASK_OPTS)
-def assemble_task(records: list[Record], ctx: BuildContext, dataset: str, version: str, started: float) -> Record:
+def assemble_task(
+    records: list[Record], ctx: BuildContext, dataset: str, version: str, explicit: bool, started: float
+) -> Record:
     """Splits, export, report and publishing."""
-    return dataset_stages.assemble_dataset(records, ctx, dataset=dataset, version=version, started=started)
+    return dataset_stages.assemble_dataset(
+        records, ctx, dataset=dataset, version=version, started=started, explicit_version=explicit
+    )
 
 
 def _batches(records: list[Record], size: int) -> list[list[Record]]:
@@ -111,18 +117,27 @@ def build_dataset(
     dataset: str | None = None,
     version: str | None = None,
     progress_bars: bool = False,
+    lock_wait_s: float = 0.0,
 ) -> Record:
-    """Build the dataset from raw: every parameter of the build is a flow parameter."""
+    """Build the dataset from raw: every parameter of the build is a flow parameter.
+
+    One build at a time per output root (``lock_wait_s``: how long a second one waits for the
+    first before refusing); what a killed build left half-done is cleared first.
+    """
     started = time.perf_counter()
     log = get_run_logger()
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
-    records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
-    runner = ctx.cfg.runner
-    batches = _batches(records, runner.episodes_per_task)
-    fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
-    log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
-    settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
-    report = assemble_task(settled, ctx, dataset or ctx.cfg.export.dataset, version or ctx.cfg.export.version, started)
+    with BuildLock(ctx.out_root, wait_s=lock_wait_s):
+        for p in clean_leftovers(ctx.out_root):
+            log.warning("removed %s, left half-done by an interrupted build", p)
+        records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
+        runner = ctx.cfg.runner
+        batches = _batches(records, runner.episodes_per_task)
+        fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
+        log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
+        settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
+        name = dataset or ctx.cfg.export.dataset
+        report = assemble_task(settled, ctx, name, version or ctx.cfg.export.version, version is not None, started)
     published = Path(out_root) / "export" / report["dataset"] / report["version"]
     publish_outcomes(report, card_summary(published))
     log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))
@@ -145,8 +160,9 @@ def run_build(
     version: str | None = None,
     *,
     progress_bars: bool = False,
+    lock_wait_s: float = 0.0,
 ) -> Record:
     """Run the flow (the per-episode fan-out on the task runner the config asks for)."""
     return build_dataset(
-        str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version, progress_bars
+        str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version, progress_bars, lock_wait_s
     )

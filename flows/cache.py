@@ -14,20 +14,37 @@ import json
 import os
 import shutil
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from flows.faults import crash_point
 from tasks.atomic import canonical_json, write_json_atomic
 
 RECORD = "record.json"
 
 
+#: What the most recent keys of this process were made from (key -> payload), so that a cache
+#: miss can record its parts and a later build can say why it recomputed (:mod:`tasks.recompute`).
+_PARTS: OrderedDict[str, dict[str, Any]] = OrderedDict()
+_PARTS_KEPT = 4096
+
+
 def stage_key(stage: str, version: int, config: dict[str, Any], inputs: dict[str, Any]) -> str:
     """The content address of one stage run."""
     payload = {"stage": stage, "version": version, "config": config, "inputs": inputs}
-    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+    key = hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+    _PARTS[key] = payload
+    if len(_PARTS) > _PARTS_KEPT:
+        _PARTS.popitem(last=False)
+    return key
+
+
+def key_parts(key: str) -> dict[str, Any] | None:
+    """The payload ``key`` was made from in this process, if it was made here recently."""
+    return _PARTS.get(key)
 
 
 def file_sha256(path: Path, memo_dir: Path | None = None) -> str:
@@ -112,6 +129,10 @@ def run_cached(
     with cache.build(stage, key) as d:
         outputs, info = compute(d)
         record = {"stage": stage, "key": key, "outputs": outputs, "info": info}
+        parts = key_parts(key)
+        if parts is not None:  # what the key was made from: a later miss is explained against it
+            record["parts"] = parts
+        crash_point(f"stage:{stage}")  # outputs written, not yet committed
         cache.write_record(d, record)
     return record, False
 

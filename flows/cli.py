@@ -28,7 +28,9 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, type=Path)
     b.add_argument("--config", type=Path, default=DEFAULT_PIPELINE)
     b.add_argument("--dataset")
-    b.add_argument("--version")
+    b.add_argument("--version", help="publish exactly this x.y.z (default: export.version, then the next patch)")
+    b.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="wait this long for another build on the same --out to finish (default: refuse at once)")
     t = sub.add_parser("templates", help="Tier 1 instruction templates: draw one for an episode, or their shares")
     tsub = t.add_subparsers(dest="action", required=True)
     d = tsub.add_parser("draw", help="the template a collection station should show for an episode (seeded)")
@@ -107,6 +109,8 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
     )
     for n in report.get("notes", []):
         con.print(f"note: {n}")
+    for stage, causes in report.get("recomputed", {}).items():
+        con.print(f"recomputed {stage}: " + ", ".join(f"{n} ({why})" for why, n in causes.items()))
     con.print(f"processed episodes: {out_root / 'processed'}")
     con.print(f"export:             {export}")
     con.print(" " * 20 + "(hdf5/, rlds/, stats.json, splits.json, report.json, load_example.py)")
@@ -116,23 +120,31 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
 def _build(args: argparse.Namespace) -> int:
     from flows.context import BuildError, load_context
     from flows.prefect_env import configure
+    from tasks.build_lock import BuildLock, BuildLockedError
     from tasks.config import ConfigError
 
     try:
         ctx = load_context(args.raw, args.calib, args.out, args.config)  # fail before Prefect starts
     except (ConfigError, BuildError) as exc:
         return _fail(str(exc))
+    try:
+        lock = BuildLock(ctx.out_root, wait_s=args.wait).__enter__()  # before Prefect, whose home is in the root
+    except BuildLockedError as exc:
+        return _fail(str(exc))
     configure(prefect_home=ctx.out_root / "cache" / "prefect")
     from flows.build import run_build
     from flows.dataset_stages import VerifyError
+    from flows.publish import VersionError
 
     t0 = time.perf_counter()
     try:
         report = run_build(
             args.raw, args.calib, args.out, args.config, args.dataset, args.version, progress_bars=sys.stderr.isatty()
         )
-    except VerifyError as exc:
+    except (VerifyError, VersionError) as exc:
         return _fail(str(exc))
+    finally:
+        lock.__exit__(None, None, None)
     print_summary(report, args.out, total_seconds=time.perf_counter() - t0)
     return 0
 

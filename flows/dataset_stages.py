@@ -1,27 +1,31 @@
 """Dataset-level stages: splits, the HDF5 export, report and publishing, at the edge.
 
 An export version is assembled in a staging directory beside its final place and renamed
-into place at the end, so a reader sees the previous version or the new one, never half.
+into place at the end, so a reader sees the previous version or the new one, never half
+(:mod:`flows.publish`); a build whose content equals the latest version's publishes nothing.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import uuid
 from pathlib import Path
 from typing import Any
 
-from flows import export_stage, presentation
+from flows import episode_stages, export_stage, history, presentation
+from flows import publish as publish_mod
 from flows.cache import publish_link, run_cached, stage_key
 from flows.context import BuildContext
 from flows.episode_stages import metadata_with_template
+from tasks import conventions as conventions_mod
 from tasks import export_hdf5 as export_mod
 from tasks import export_layouts as layouts_mod
 from tasks import language as language_mod
+from tasks import rlds as rlds_mod
 from tasks import splits as splits_mod
+from tasks import stats as stats_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.conventions import conventions
 from tasks.load_example import load_example_py
@@ -39,6 +43,10 @@ EXPORTED_METRICS = {
     Check.EE_PROJECTION.value: ("median_error_px", "fraction_within_tol"),
     Check.DEPTH_FK.value: ("median_m", "p90_m"),
 }
+
+
+#: Bump when what assembly writes changes for the same inputs (card, review page, report layout).
+ASSEMBLY_VERSION = 1
 
 
 class VerifyError(RuntimeError):
@@ -213,18 +221,6 @@ def flag_rate_warnings(records: list[dict[str, Any]], band: tuple[float, float])
     ]
 
 
-def publish(staging: Path, final: Path) -> None:
-    """Swap the staged version into place and point ``LATEST`` at it."""
-    trash = None
-    if final.exists():
-        trash = final.with_name(f".trash-{final.name}-{uuid.uuid4().hex[:8]}")
-        os.replace(final, trash)
-    os.replace(staging, final)
-    write_bytes_atomic(final.parent / "LATEST", (final.name + "\n").encode())
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
-
-
 def prune_processed(records: list[dict[str, Any]], ctx: BuildContext) -> None:
     """processed/ mirrors this build: drop files of episodes that are now rejected or gone."""
     keep = {
@@ -239,10 +235,85 @@ def prune_processed(records: list[dict[str, Any]], ctx: BuildContext) -> None:
                 p.unlink()
 
 
-def assemble_dataset(
-    records: list[dict[str, Any]], ctx: BuildContext, *, dataset: str, version: str, started: float
+def content_key(records: list[dict[str, Any]], splits: dict[str, str], ctx: BuildContext) -> str:
+    """What decides an export's content.
+
+    Every episode's stage keys, status and split, the config (all but the runner's and the roots'),
+    the modality spec and the dataset stages' versions.
+    """
+    episodes = sorted(
+        (r["file"], r.get("episode_id"), r["status"], splits.get(r.get("episode_id") or ""),
+         {s: e["key"] for s, e in r.get("stages", {}).items() if "key" in e})
+        for r in records
+    )  # fmt: skip
+    config = {k: v for k, v in ctx.cfg.model_dump(mode="json").items() if k not in ("runner", "paths")}
+    versions = {
+        "assembly": ASSEMBLY_VERSION,
+        "export_hdf5": export_mod.STAGE_VERSION,
+        "export_layouts": layouts_mod.STAGE_VERSION,
+        "export_rlds": rlds_mod.STAGE_VERSION,
+        "splits": splits_mod.STAGE_VERSION,
+        "stats": stats_mod.STAGE_VERSION,
+        "verify": export_stage.VERIFY_VERSION,
+        "preview": presentation.PREVIEW_VERSION,
+        "conventions": conventions_mod.VERSION,
+    }
+    return stage_key("export", ASSEMBLY_VERSION, config, {"episodes": episodes, "spec": ctx.spec_sha256, **versions})
+
+
+def _unchanged_report(
+    records: list[dict[str, Any]], splits: dict[str, str], published: Path, started: float, dataset: str
 ) -> dict[str, Any]:
-    """Splits, both exports, statistics, report; publish the version atomically. Returns the report."""
+    """This build's report when its content is already published.
+
+    The episodes as this build saw them, the dataset stages as cached from the published version
+    (whose report.json stays as it is).
+    """
+    before = json.loads((published / "report.json").read_text())
+    per_episode = set(episode_stages.STAGES)
+    dataset_stages = {
+        name: {"computed": 0, "cached": s["computed"] + s["cached"], "seconds": 0.0}
+        for name, s in before["stages"].items()
+        if name not in per_episode
+    }
+    report = build_report(
+        dataset,
+        published.name,
+        records,
+        splits,
+        stage_totals(records, dataset_stages),
+        [f"export unchanged: {dataset} {published.name} (LATEST) already holds this content; nothing published"],
+        wall_seconds=time.perf_counter() - started,
+    )
+    for key in ("language", "splits", "stats", "layouts", "verify", "card"):
+        if key in before:
+            report[key] = before[key]
+    return report
+
+
+def _finish(report: dict[str, Any], records: list[dict[str, Any]], ctx: BuildContext) -> dict[str, Any]:
+    """What every finished build leaves besides the export: its stage keys, its report, processed/ pruned."""
+    history.save_keys(ctx.out_root, records)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    write_json_atomic(ctx.out_root / "reports" / f"{stamp}-{report['version']}-{uuid.uuid4().hex[:6]}.json", report)
+    prune_processed(records, ctx)
+    return report
+
+
+def assemble_dataset(
+    records: list[dict[str, Any]],
+    ctx: BuildContext,
+    *,
+    dataset: str,
+    version: str,
+    started: float,
+    explicit_version: bool = False,
+) -> dict[str, Any]:
+    """Splits, both exports, statistics, report; publish a new version atomically. Returns the report.
+
+    ``version`` is ``export.version`` (the first version; later content gets the next patch) or,
+    with ``explicit_version``, exactly the version to publish (:func:`flows.publish.choose_version`).
+    """
     t0 = time.perf_counter()
     reviews = parse_reviews(ctx.raw_root / "reviews.jsonl")
     records = apply_reviews(records, reviews)
@@ -250,6 +321,15 @@ def assemble_dataset(
     ledger, groups = splits_mod.ledger_from_splits_json(previous_splits(root))
     result = assign_splits(records, ctx, ledger, groups)
     splits = result.assignments
+    records, recomputed = history.explain_records(
+        records, ctx.cache, history.previous_keys(ctx.out_root), episode_stages.STAGES
+    )
+    ckey = content_key(records, splits, ctx)
+    version, unchanged = publish_mod.choose_version(root, version, ckey, explicit=explicit_version)
+    if unchanged:
+        report = _unchanged_report(records, splits, root / version, started, dataset)
+        report.update(published=False, content_key=ckey, recomputed=recomputed)
+        return _finish(report, records, ctx)
     t_splits = round(time.perf_counter() - t0, 4)
     root.mkdir(parents=True, exist_ok=True)
     staging = root / f".staging-{version}-{uuid.uuid4().hex[:8]}"
@@ -303,6 +383,7 @@ def assemble_dataset(
         report["stats"] = {k: v for k, v in stats.items() if k != "seconds"}
         report["layouts"] = layouts["files"]
         report["verify"] = verified
+        report.update(published=True, content_key=ckey, recomputed=recomputed)
         shown = presentation.card_and_review_page(report, records, staging, previews)
         report["card"] = {"files": shown["files"]}
         report["stages"][Stage.REPORT.value] = {
@@ -319,9 +400,9 @@ def assemble_dataset(
                 f"export {dataset} {version} failed verification through the dataloaders; nothing was published "
                 f"(the previous version is intact), report in {failed_report}: " + " | ".join(failures)
             )
-        publish(staging, root / version)
+        publish_mod.write_manifest(staging, ckey, {"dataset": dataset, "version": version})
+        publish_mod.publish(staging, root / version)
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
-    prune_processed(records, ctx)
-    return report
+    return _finish(report, records, ctx)

@@ -147,8 +147,8 @@ def ingest(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     record, cached = run_cached(ctx.cache, Stage.INGEST.value, key, compute)
     rec = _timed(rec, Stage.INGEST, key, cached, t0)
     info = record["info"]
-    if "error" in info:
-        return reject(rec, Check(info["error"]["check"]), info["error"]["detail"])
+    if "error" in info:  # the cached detail names no path (raw roots move); the reason names this one
+        return reject(rec, Check(info["error"]["check"]), f"{path}: {info['error']['detail']}")
     return {**rec, **info, "paths": {}}
 
 
@@ -156,6 +156,11 @@ def ingest(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
 
 
 def _calibration(rec: Record, ctx: BuildContext) -> CalibrationFile:
+    """The calibration in force for the episode; CalibrationError naming the file and problem when none is usable.
+
+    A broken file of the episode's rig rejects the episodes it may be in force for (all of the rig's
+    when its ``valid_from`` cannot be read; see ``CalibrationIndex.resolve``); other rigs build as before.
+    """
     stamp = str(rec["metadata"]["recorded_at"])
     try:
         when = datetime.fromisoformat(stamp.replace("Z", "+00:00"))
@@ -219,6 +224,11 @@ def validate(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record
         f"{n}: {c['detail']}"
         for n, c in info["checks"].items()
         if not c["passed"] and c["severity"] == Severity.WARN.value
+    ]
+    # unusable files of the rig that are not in force here: not silently dropped, named on each episode
+    warnings += [
+        f"{Check.CALIBRATION.value}: {why} (ignored: not the calibration in force for this episode)"
+        for why in ctx.calibs.ignored(str(rec["metadata"]["rig_id"]))
     ]
     return {
         **rec,
@@ -426,8 +436,10 @@ def language(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record
         arrays, summary = language_mod.language_per_step(
             timestamps,
             str(rec["metadata"]["recorded_at"]),
-            read_narrations(nar_path),
-            read_captions(cap_path),
+            # messages name the file relative to the raw root, as the report's "file" does: the cached
+            # warnings stay true when the raw root moves (the key is the files' content, not their place)
+            read_narrations(nar_path, nar_path.relative_to(ctx.raw_root).as_posix()),
+            read_captions(cap_path, cap_path.relative_to(ctx.raw_root).as_posix()),
             _parsed(language_mod.load_settings, settings_path, inputs["settings"]),
             grasp_close_ns=features.get("grasp_close_ns"),
             grasp_open_ns=features.get("grasp_open_ns"),

@@ -17,6 +17,7 @@ from typing import Any
 
 from flows.cache import StageCache, publish_link, run_cached, stage_key
 from flows.context import BuildContext
+from flows.faults import crash_point
 from tasks import export_hdf5 as export_mod
 from tasks import stats as stats_mod
 from tasks.atomic import write_json_atomic
@@ -185,6 +186,7 @@ def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: d
     ours["settings"] = cfg_stats
     octo_name = stats_mod.octo_statistics_filename("\n".join(e["key"] for e in train.values()))
     write_json_atomic(staging / "stats.json", ours)
+    crash_point("stats")  # halfway: stats.json written, Octo's and LeRobot's not
     write_json_atomic(staging / octo_name, stats_mod.octo_statistics(finalized, masks, **counts))
     write_json_atomic(staging / "lerobot" / "meta" / "stats.json", stats_mod.lerobot_stats(finalized))
     files = ["stats.json", octo_name, "lerobot/meta/stats.json"]

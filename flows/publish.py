@@ -1,0 +1,165 @@
+"""Export versions: immutable once published, chosen by content, swapped in by one rename.
+
+- A build assembles its version in ``export/<dataset>/.staging-*`` and publishes it with one
+  ``rename`` to a directory that does not exist yet, then points ``LATEST`` at it (written to a
+  temporary name and renamed). A reader sees the previous version or the new one, never half,
+  and a build killed at any moment leaves every published version as it was.
+- A published version is never rewritten. A build whose content (its *content key*: every
+  episode's stage keys and status, the config, the dataset stages' versions) equals LATEST's
+  publishes nothing; one with other content publishes the configured ``export.version`` if it is
+  free, else the next patch version (0.1.0 -> 0.1.1). ``--version`` names a version exactly and is
+  refused when that version holds other content.
+- ``manifest.json`` in every version lists each file's sha256 and size, and the content key.
+- Leftovers of a killed build (staging directories, cache build directories, temporary files)
+  are removed at the start of the next build, under the output root's lock.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+from tasks.atomic import write_bytes_atomic, write_json_atomic
+
+LATEST = "LATEST"
+MANIFEST = "manifest.json"
+_SEMVER = re.compile(r"^(\d+)\.(\d+)\.(\d+)$")
+#: Files whose bytes carry this build's timings or times; the manifest marks them, and content
+#: comparisons (determinism, crash recovery) leave them out.
+VOLATILE = ("report.json", "dataset_card.md", "review.html", "manifest.json")
+
+
+class VersionError(RuntimeError):
+    """A requested export version cannot be published (it is taken by other content)."""
+
+
+def semver(version: str) -> tuple[int, int, int] | None:
+    """``(major, minor, patch)`` of an ``x.y.z`` version, else None."""
+    m = _SEMVER.match(version)
+    return (int(m[1]), int(m[2]), int(m[3])) if m else None
+
+
+def published_versions(root: Path) -> list[str]:
+    """The published versions under ``export/<dataset>/``, oldest first."""
+    if not root.is_dir():
+        return []
+    found = [p.name for p in root.iterdir() if p.is_dir() and semver(p.name) and (p / MANIFEST).is_file()]
+    return sorted(found, key=lambda v: semver(v) or (0, 0, 0))
+
+
+def latest_version(root: Path) -> str | None:
+    """The version ``LATEST`` names, if it is there."""
+    try:
+        name = (root / LATEST).read_text().strip()
+    except OSError:
+        return None
+    return name if (root / name).is_dir() else None
+
+
+def content_key_of(version_dir: Path) -> str | None:
+    """The content key a published version's manifest records."""
+    try:
+        return json.loads((version_dir / MANIFEST).read_text()).get("content_key")
+    except (OSError, ValueError):
+        return None
+
+
+def choose_version(root: Path, configured: str, content_key: str, *, explicit: bool) -> tuple[str, bool]:
+    """The version this build publishes, and whether its content is already published there.
+
+    Args:
+        root: ``export/<dataset>/``.
+        configured: ``export.version`` (a base) or the ``--version`` asked for.
+        content_key: this build's content key.
+        explicit: the version was asked for by name (``--version``): exactly it, or refuse.
+
+    Returns:
+        ``(version, unchanged)``: with ``unchanged`` True nothing is to be published.
+    """
+    if semver(configured) is None:
+        raise VersionError(f"export version {configured!r} is not x.y.z (TFDS needs that form); fix export.version")
+    versions = published_versions(root)
+    if explicit:
+        if configured in versions:
+            if content_key_of(root / configured) == content_key:
+                return configured, True
+            raise VersionError(
+                f"export version {configured} is already published under {root} with other content, and a "
+                "published version is never rewritten; pass a new --version, or omit it to publish the next one"
+            )
+        return configured, False
+    latest = latest_version(root)
+    if latest is not None and content_key_of(root / latest) == content_key:
+        return latest, True
+    if configured not in versions and not (root / configured).exists():
+        return configured, False
+    major, minor, _ = semver(configured) or (0, 0, 0)
+    patch = max((semver(v) or (0, 0, 0))[2] for v in versions if (semver(v) or ())[:2] == (major, minor))
+    candidate = f"{major}.{minor}.{patch + 1}"
+    while (root / candidate).exists():  # a directory without a manifest: never overwrite it
+        patch += 1
+        candidate = f"{major}.{minor}.{patch + 1}"
+    return candidate, False
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(staging: Path, content_key: str, extra: dict[str, Any]) -> dict[str, Any]:
+    """``manifest.json``: every file's sha256 and size (relative paths), the content key, and ``extra``."""
+    files = {}
+    for p in sorted(staging.rglob("*")):
+        if p.is_file() and p.name != MANIFEST:
+            rel = p.relative_to(staging).as_posix()
+            files[rel] = {"sha256": file_digest(p), "bytes": p.stat().st_size}
+    doc = {"content_key": content_key, **extra, "volatile": list(VOLATILE), "files": files}
+    write_json_atomic(staging / MANIFEST, doc)
+    return doc
+
+
+def content_digests(version_dir: Path) -> dict[str, str]:
+    """``{relative path: sha256}`` of a published version's content files (the volatile ones left out)."""
+    doc = json.loads((version_dir / MANIFEST).read_text())
+    return {rel: f["sha256"] for rel, f in doc["files"].items() if Path(rel).name not in VOLATILE}
+
+
+def publish(staging: Path, final: Path) -> None:
+    """Rename the staged version to ``final`` (which must not exist) and point ``LATEST`` at it."""
+    if final.exists():
+        raise VersionError(f"{final} exists; a published version is never rewritten")
+    os.rename(staging, final)
+    write_bytes_atomic(final.parent / LATEST, (final.name + "\n").encode())
+
+
+def clean_leftovers(out_root: Path) -> list[Path]:
+    """Remove what killed builds left half-done (call only while holding the root's lock)."""
+    removed: list[Path] = []
+    patterns = (
+        "export/*/.staging-*",  # a version being assembled
+        "export/*/.trash-*",
+        "export/*/.*.tmp-*",  # LATEST being rewritten
+        "cache/*/*/.build-*",  # a stage's outputs, not yet committed
+        "cache/fingerprints/.*.tmp-*",
+        "processed/.*.tmp-*",
+        "state/.*.tmp-*",
+        "reports/.*.tmp-*",
+    )
+    for pattern in patterns:
+        for p in out_root.glob(pattern):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
