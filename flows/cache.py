@@ -140,6 +140,11 @@ def run_cached(
 def publish_link(src: Path, dest: Path) -> None:
     """Make ``dest`` a hard link (or copy, across filesystems) of ``src``, replaced atomically."""
     dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        if os.path.samefile(src, dest):
+            return  # already that file (renaming a hard link over itself would leave the temporary behind)
+    except OSError:
+        pass
     tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         os.link(src, tmp)

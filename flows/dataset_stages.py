@@ -369,6 +369,7 @@ def assemble_dataset(
         )
         t_rep = time.perf_counter()
         notes = [
+            *(f"calibration: {path}: {why}" for path, why in sorted(ctx.calibs.errors.items())),
             *split_notes(result),
             *reviews.problems,
             *flag_rate_warnings(records, ctx.cfg.consistency.expected_flag_rate),

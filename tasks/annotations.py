@@ -2,8 +2,11 @@
 
 ``annotations/narrations/<episode_id>.jsonl`` (Tier 2) and ``annotations/captions/<episode_id>.jsonl``
 (Tier 3) are JSON lines with times in seconds from the episode's ``recorded_at``. A line that is
-not JSON, or lacks a key, or has a value of the wrong type, is skipped and reported with its file
-and line number and what to fix; the others are kept. A missing file is no annotation, not an error.
+not UTF-8, not JSON, or lacks a key, or has a value of the wrong type, is skipped and reported with
+its file and line number and what to fix; the others are kept (the language stage puts the reports
+in the episode's warnings in report.json; the episode keeps its status). A missing file is no
+annotation, not an error. Lines are split at line feeds only, as JSON lines are, so a U+2028 inside a
+string stays in its line.
 """
 
 from __future__ import annotations
@@ -82,39 +85,47 @@ def _caption(obj: dict[str, Any], line: int) -> Caption:
     return Caption(_text(obj, "model"), _number(obj, "t_s"), _text(obj, "text"), conf, line)
 
 
-def _read(path: Path, parse: Any, example: str) -> AnnotationFile:
+def _read(path: Path, parse: Any, example: str, name: str | None) -> AnnotationFile:
     if not path.is_file():
         return AnnotationFile(None, (), ())
+    shown = name or str(path)
     records: list[Any] = []
     problems: list[str] = []
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        return AnnotationFile(str(path), (), (f"{path}: unreadable ({exc}); rewrite it as UTF-8 JSON lines",))
-    for i, raw in enumerate(lines, start=1):
-        if not raw.strip():
+        data = path.read_bytes()
+    except OSError as exc:
+        return AnnotationFile(str(path), (), (f"{shown}: cannot read ({exc.strerror}); check its permissions",))
+    for i, raw in enumerate(data.split(b"\n"), start=1):
+        try:
+            text = raw.decode("utf-8-sig" if i == 1 else "utf-8")
+        except UnicodeDecodeError as exc:
+            problems.append(f"{shown}:{i}: not UTF-8 ({exc.reason} at byte {exc.start}); rewrite the line as UTF-8")
+            continue
+        if not text.strip():
             continue
         try:
-            obj = json.loads(raw)
+            obj = json.loads(text)
             if not isinstance(obj, dict):
                 raise TypeError("a line must be a JSON object")
             records.append(parse(obj, i))
         except json.JSONDecodeError as exc:
-            problems.append(f"{path}:{i}: not JSON ({exc.msg}); fix or delete the line")
+            problems.append(f"{shown}:{i}: not JSON ({exc.msg}); fix or delete the line")
+        except RecursionError:
+            problems.append(f"{shown}:{i}: not JSON (nested too deeply); fix or delete the line")
         except KeyError as exc:
-            problems.append(f"{path}:{i}: missing key {exc}; a line looks like {example}")
+            problems.append(f"{shown}:{i}: missing key {exc}; a line looks like {example}")
         except TypeError as exc:
-            problems.append(f"{path}:{i}: {exc}")
+            problems.append(f"{shown}:{i}: {exc}")
     return AnnotationFile(str(path), tuple(records), tuple(problems))
 
 
-def read_narrations(path: Path) -> AnnotationFile:
-    """Tier 2 segments of one episode (records are ``Narration``)."""
+def read_narrations(path: Path, name: str | None = None) -> AnnotationFile:
+    """Tier 2 segments of one episode (records are ``Narration``); ``name`` is the file in messages (default: path)."""
     example = '{"annotator_id": "ann-1", "start_s": 0.0, "end_s": 1.2, "text": "reach toward the red cup"}'
-    return _read(path, _narration, example)
+    return _read(path, _narration, example, name)
 
 
-def read_captions(path: Path) -> AnnotationFile:
-    """Tier 3 keyframe captions of one episode (records are ``Caption``)."""
+def read_captions(path: Path, name: str | None = None) -> AnnotationFile:
+    """Tier 3 keyframe captions of one episode (records are ``Caption``); ``name`` as for narrations."""
     example = '{"model": "vlm-1", "t_s": 3.0, "text": "the arm lifts the cup", "confidence": 0.8}'
-    return _read(path, _caption, example)
+    return _read(path, _caption, example, name)

@@ -16,6 +16,14 @@ from tasks.vocab import ID_PATTERN, Check, Severity, Status
 DECISIONS = ("accept", "reject")
 
 
+class ReviewsError(RuntimeError):
+    """reviews.jsonl exists but cannot be read: the build stops before it publishes anything.
+
+    Going on without the decisions would export episodes a reviewer rejected; a broken *line* only
+    costs that line's decision, and is reported.
+    """
+
+
 @dataclass(frozen=True)
 class Reviews:
     """The last decision per episode, and every line that could not be used (file:line: why)."""
@@ -25,12 +33,24 @@ class Reviews:
 
 
 def parse_reviews(path: Path) -> Reviews:
-    """Read reviews.jsonl; a broken line is reported with its number, never fatal. Later lines win."""
+    """Read reviews.jsonl; a broken line is reported (file:line, the fix) and skipped, never fatal. Later lines win.
+
+    The problems go into the report's notes; every other line's decision still applies.
+
+    Raises:
+        ReviewsError: the file is there but cannot be read at all.
+    """
     if not path.is_file():
         return Reviews({}, ())
+    try:
+        text = path.read_bytes().decode("utf-8-sig", errors="replace")
+    except OSError as exc:
+        raise ReviewsError(
+            f"{path}: cannot read ({exc.strerror}); fix its permissions, or move it away to build without decisions"
+        ) from exc
     decisions: dict[str, dict[str, Any]] = {}
     problems: list[str] = []
-    for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+    for n, line in enumerate(text.split("\n"), start=1):
         if not line.strip():
             continue
         try:
@@ -38,9 +58,14 @@ def parse_reviews(path: Path) -> Reviews:
         except json.JSONDecodeError as exc:
             problems.append(f"{path}:{n}: not JSON ({exc.msg}); fix or delete the line")
             continue
+        except RecursionError:
+            problems.append(f"{path}:{n}: not JSON (nested too deeply); fix or delete the line")
+            continue
         eid = d.get("episode_id") if isinstance(d, dict) else None
         if not isinstance(eid, str) or not ID_PATTERN.match(eid):
-            problems.append(f"{path}:{n}: 'episode_id' missing or invalid")
+            problems.append(
+                f"{path}:{n}: 'episode_id' missing or invalid; a line looks like {review_line('<id>', 'accept')}"
+            )
             continue
         if d.get("decision") not in DECISIONS:
             problems.append(f"{path}:{n}: 'decision' must be one of {list(DECISIONS)}, got {d.get('decision')!r}")

@@ -111,6 +111,22 @@ def test_broken_lines_are_reported_with_line_numbers_and_the_rest_kept(tmp_path:
     assert f"{path}:4: ann-a: end_s 1.0 is not after start_s 2.0; dropped" in res.problems
 
 
+def test_a_line_that_is_not_utf8_costs_only_that_line(tmp_path: Path):
+    path = tmp_path / "n.jsonl"
+    good = [
+        json.dumps(seg("ann-a", 0.0, 1.0, "open gripper")),
+        json.dumps(seg("ann-a", 1.0, 2.0, "lift\u2028cup"), ensure_ascii=False),
+    ]
+    path.write_bytes(b"\xef\xbb\xbf" + good[0].encode() + b"\n\xff\xfe broken\n" + good[1].encode() + b"\r\n")
+    f = read_narrations(path, "annotations/narrations/n.jsonl")
+    assert [r.text for r in f.records] == ["open gripper", "lift\u2028cup"]  # BOM, CRLF and U+2028 are no problem
+    assert [r.line for r in f.records] == [1, 3]
+    assert f.problems == (
+        "annotations/narrations/n.jsonl:2: not UTF-8 (invalid start byte at byte 0); rewrite the line as UTF-8",
+    )
+    assert f.path == str(path)
+
+
 def test_no_annotations_give_empty_strings_with_a_false_mask(tmp_path: Path):
     f = read_narrations(tmp_path / "missing.jsonl")
     assert f.path is None and f.records == () and f.problems == ()

@@ -225,8 +225,15 @@ def test_a_second_build_on_the_same_root_is_refused(sim: Path, base: dict, tmp_p
 
 
 def test_two_cold_builds_have_identical_content(sim: Path, base: dict, tmp_path: Path):
+    """The second build in a process of its own: protobuf's map order differs between processes."""
     other = tmp_path / "other"
-    rep = run_build(sim / "raw", sim / "calib", other, TEST_PIPELINE)
+    cli = subprocess.run(
+        [sys.executable, "-m", "flows.cli", "build", "--raw", str(sim / "raw"), "--calib", str(sim / "calib"),
+         "--out", str(other), "--config", str(TEST_PIPELINE)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert cli.returncode == 0, cli.stderr[-3000:]
+    rep = json.loads((_export(other, "0.1.0") / "report.json").read_text())
     assert rep["content_key"] == base["report"]["content_key"]
     a, b = content_digests(_export(base["out"], "0.1.0")), content_digests(_export(other, "0.1.0"))
     assert set(a) == set(b)

@@ -476,3 +476,28 @@ def test_write_review_page_is_atomic_and_overwrites(tmp_path):
         write_review_page(path, [{"episode_id": "x"}], dataset="d", version="v", previews={})  # no status
     assert path.read_text(encoding="utf-8").startswith("<!DOCTYPE html>")  # the previous page is intact
     assert sorted(p.name for p in path.parent.iterdir()) == ["review.html"]
+
+
+def test_reviews_broken_lines_named_the_rest_applied(tmp_path: Path, monkeypatch):
+    from tasks.reviews import ReviewsError
+
+    path = tmp_path / "reviews.jsonl"
+    lines = [review_line("sess01.ep0003", "accept"), "{broken", '{"episode_id": "../x", "decision": "reject"}']
+    lines.append(review_line("sess02.ep0002", "reject"))
+    path.write_bytes(b"\xef\xbb\xbf" + "\n".join(lines).encode())  # a BOM, and no newline at the end
+    parsed = parse_reviews(path)
+    assert {k: v["decision"] for k, v in parsed.decisions.items()} == {
+        "sess01.ep0003": "accept",
+        "sess02.ep0002": "reject",
+    }
+    assert parsed.problems == (
+        f"{path}:2: not JSON (Expecting property name enclosed in double quotes); fix or delete the line",
+        f"{path}:3: 'episode_id' missing or invalid; a line looks like {review_line('<id>', 'accept')}",
+    )
+
+    def unreadable(self):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "read_bytes", unreadable)
+    with pytest.raises(ReviewsError, match=r"reviews.jsonl: cannot read \(Permission denied\); fix its permissions"):
+        parse_reviews(path)

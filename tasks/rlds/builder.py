@@ -275,9 +275,33 @@ def write_rlds(
         tempfile.TemporaryDirectory(prefix="databuild-rlds-downloads-") as download_dir,
         _shuffle_buffer(buffer_mb),
         _zlib_level(zlib_level),
+        _deterministic_examples(),
     ):
         builder.download_and_prepare(download_dir=download_dir, download_config=tfds.download.DownloadConfig(**config))
     return Path(builder.data_dir)
+
+
+@contextlib.contextmanager
+def _deterministic_examples() -> Iterator[None]:
+    """Serialize each ``tf.train.Example`` with its feature map in key order while the dataset is written.
+
+    TFDS calls ``SerializeToString()``, whose map order is protobuf's hash order: the same episodes
+    gave other bytes in another process, so two builds of the same inputs could not be compared
+    by checksum. ``deterministic=True`` writes the same message (every reader parses it alike).
+    """
+    from tensorflow_datasets.core import example_serializer
+
+    cls = example_serializer.ExampleSerializer
+    before = cls.serialize_example
+
+    def serialize_example(self: Any, example: Any) -> Any:
+        return self.get_tf_example(example).SerializeToString(deterministic=True)
+
+    cls.serialize_example = serialize_example
+    try:
+        yield
+    finally:
+        cls.serialize_example = before
 
 
 @contextlib.contextmanager
