@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 import traceback
 from pathlib import Path
@@ -46,7 +48,7 @@ def run_episode(rec: Record, ctx: BuildContext) -> Record:
     memo: episode_stages.Memo = {}
     for stage in episode_stages.STAGES:
         rec = _guarded(stage, rec, ctx, memo)
-    return rec
+    return {**rec, "worker": {"host": socket.gethostname(), "pid": os.getpid()}}  # where it ran (scale-out)
 
 
 _TASK_OPTS = {"cache_policy": NO_CACHE, "persist_result": False}
@@ -145,9 +147,29 @@ def build_dataset(
 
 
 def task_runner(runner: RunnerConfig) -> TaskRunner:
-    """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names, for the per-episode fan-out."""
+    """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names, for the per-episode fan-out.
+
+    ``dask``: the scheduler at ``runner.address``, or a ``LocalCluster`` of ``max_workers`` single-threaded
+    worker processes (no dashboard: nothing listens beyond what the build needs) for the subflow's lifetime.
+    Hand Dask batches (``episodes_per_task``): each task costs it ~0.1 s.
+    """
     if runner.kind == "processes":
         return ProcessPoolTaskRunner(max_workers=runner.max_workers)
+    if runner.kind == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        if runner.address:
+            return DaskTaskRunner(address=runner.address)
+        return DaskTaskRunner(
+            cluster_class="distributed.LocalCluster",
+            cluster_kwargs={
+                "n_workers": runner.max_workers,
+                "threads_per_worker": 1,
+                "processes": True,
+                "dashboard_address": None,
+                "host": "127.0.0.1",
+            },
+        )
     return ThreadPoolTaskRunner(max_workers=runner.max_workers)
 
 

@@ -174,11 +174,15 @@ class ExportConfig(_Strict):
 class RunnerConfig(_Strict):
     """Where the flow's tasks run."""
 
-    # Dask (prefect-dask) comes with the operations issue; a config naming it fails here rather than half-working.
-    kind: Literal["threads", "processes"] = Field(
+    kind: Literal["threads", "processes", "dask"] = Field(
         "threads",
-        description="task runner: threads (Prefect's thread pool) or processes (its spawned process pool: "
-        "real parallelism, since h5py serialises threads on one lock)",
+        description="task runner: threads (Prefect's thread pool), processes (its spawned process pool: "
+        "real parallelism, since h5py serialises threads on one lock) or dask (prefect-dask's DaskTaskRunner: "
+        "a distributed scheduler at `address`, or a LocalCluster of max_workers worker processes)",
+    )
+    address: str | None = Field(
+        None,
+        description="dask: the scheduler's address (tcp://host:8786); null starts a LocalCluster on this machine",
     )
     max_workers: int = Field(2, ge=1, description="task runs at once (threads or processes); also export workers")
     episodes_per_task: int = Field(

@@ -28,7 +28,7 @@ def episode_entry(rec: dict[str, Any], split: str | None) -> dict[str, Any]:
         entry["action_sources"] = rec["derived"]["sources"]
         if "fk_vs_recorded" in rec["derived"]:
             entry["fk_vs_recorded"] = rec["derived"]["fk_vs_recorded"]
-    for key in ("calibration", "robot", "steps", "review", "consistency", "language"):
+    for key in ("calibration", "robot", "steps", "review", "consistency", "language", "worker"):
         if key in rec:
             entry[key] = rec[key]
     return entry

@@ -239,3 +239,22 @@ def test_two_cold_builds_have_identical_content(sim: Path, base: dict, tmp_path:
     assert set(a) == set(b)
     assert {k for k in a if a[k] != b[k]} == set()
     assert any(k.startswith("rlds/") and ".tfrecord" in k for k in a) and any(k.startswith("hdf5/") for k in a)
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_build_equals_the_local_build(sim: Path, base: dict, tmp_path: Path):
+    cfg = yaml.safe_load(TEST_PIPELINE.read_text())
+    cfg["runner"] = {**cfg["runner"], "kind": "dask", "max_workers": 2, "episodes_per_task": 2}
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "conf" / "pipeline.yaml").write_text(yaml.safe_dump(cfg))
+    other = tmp_path / "dask-out"
+    rep = run_build(sim / "raw", sim / "calib", other, tmp_path / "conf" / "pipeline.yaml")
+    assert rep["content_key"] == base["report"]["content_key"]
+    assert content_digests(_export(other, "0.1.0")) == content_digests(_export(base["out"], "0.1.0"))
+    assert _counts_computed(rep) == {s: 8 for s in PER_EPISODE}
+    pids = {e["worker"]["pid"] for e in rep["episodes"]}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2  # the cluster's two worker processes ran them
+
+
+def _counts_computed(rep: dict) -> dict[str, int]:
+    return {s: rep["stages"][s]["computed"] for s in PER_EPISODE}
