@@ -1,4 +1,4 @@
-"""The ``databuild`` command: ``simulate``, ``build`` and ``templates``."""
+"""The ``databuild`` command: ``simulate``, ``build``, ``verify``, ``render``, ``calib diff`` and ``templates``."""
 
 from __future__ import annotations
 
@@ -47,6 +47,14 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--targets", nargs="*", default=None, help="target names (default: every conf/targets/*.yaml)")
     v.add_argument("--max-episodes", type=int, default=100, help="episodes each loader reads per target")
     v.add_argument("--frame-stride", type=int, default=1, help="decode the frames of every k-th step (default: all)")
+    c = sub.add_parser("calib", help="calibration revisions: what a fix changes before it is built")
+    csub = c.add_subparsers(dest="action", required=True)
+    cd = csub.add_parser("diff", help="episodes of the last build a new calibration changes; stages that re-run")
+    cd.add_argument("--raw", required=True, type=Path)
+    cd.add_argument("--calib", required=True, type=Path, help="the calibration root with the new revision")
+    cd.add_argument("--out", required=True, type=Path, help="the output root of the last build")
+    cd.add_argument("--config", type=Path, default=DEFAULT_PIPELINE)
+    cd.add_argument("--json", action="store_true", help="print the result as JSON")
     r = sub.add_parser("render", help="an episode as a synchronized multi-panel MP4 (and a contact sheet PNG)")
     r.add_argument("episode", help="episode id (OUT_ROOT/processed/<id>.h5) or a path to a processed or export .h5")
     r.add_argument("--out", required=True, type=Path, help="the MP4 to write")
@@ -146,6 +154,38 @@ def _build(args: argparse.Namespace) -> int:
     finally:
         lock.__exit__(None, None, None)
     print_summary(report, args.out, total_seconds=time.perf_counter() - t0)
+    return 0
+
+
+def _calib(args: argparse.Namespace) -> int:
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from flows.calib_diff import calib_diff
+    from flows.context import BuildError, load_context
+    from tasks.calibration import CalibrationError
+    from tasks.config import ConfigError
+
+    try:
+        result = calib_diff(load_context(args.raw, args.calib, args.out, args.config))
+    except (ConfigError, BuildError, CalibrationError) as exc:
+        return _fail(str(exc))
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    con = Console(width=160)
+    t = Table(title=f"calibration changes against the last build ({result['compared_with']})")
+    for col in ("episode", "rig", "from", "to", "stages that re-run", "changed"):
+        t.add_column(col, overflow="fold")
+    for e in result["episodes"]:
+        fields = "; ".join(f"{s}: {', '.join(f)}" for s, f in e["changed"].items()) or e.get("error", "")
+        t.add_row(e["episode_id"], e["rig_id"], e["from"], e["to"] or "-", " ".join(e["stages"]), fields)
+    con.print(t)
+    per_stage = ", ".join(f"{s} {n}" for s, n in result["stages"].items()) or "none"
+    n, kept = len(result["episodes"]), result["unchanged"]
+    con.print(f"{n} episodes change, {kept} keep their calibration; re-runs: {per_stage}")
     return 0
 
 
@@ -290,7 +330,14 @@ def _render(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     args = _parser().parse_args(argv)
-    commands = {"simulate": _simulate, "build": _build, "templates": _templates, "verify": _verify, "render": _render}
+    commands = {
+        "simulate": _simulate,
+        "build": _build,
+        "templates": _templates,
+        "verify": _verify,
+        "render": _render,
+        "calib": _calib,
+    }
     return commands[args.command](args)
 
 

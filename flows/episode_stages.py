@@ -171,16 +171,51 @@ def _calibration(rec: Record, ctx: BuildContext) -> CalibrationFile:
     return ctx.calibs.resolve(str(rec["metadata"]["rig_id"]), when)
 
 
-def _calib_slice(rec: Record, ctx: BuildContext) -> dict[str, Any]:
-    """The calibration values the validate and align stages read (and so key on)."""
-    c = ctx.calibs.by_path(rec["calibration_path"]).calib
+#: Each per-episode stage's upstream stages (their keys are among its inputs): a stage re-runs
+#: when its own inputs change or when one of these re-ran. ``databuild calib diff`` walks it.
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    Stage.INGEST.value: (),
+    Stage.VALIDATE.value: (Stage.INGEST.value,),
+    Stage.ALIGN.value: (Stage.INGEST.value,),
+    Stage.KINEMATICS.value: (Stage.ALIGN.value,),
+    Stage.CONSISTENCY.value: (Stage.ALIGN.value, Stage.KINEMATICS.value),
+    Stage.LANGUAGE.value: (Stage.ALIGN.value, Stage.KINEMATICS.value),
+    Stage.PROCESS.value: tuple(s.value for s in (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS,
+                                                 Stage.CONSISTENCY, Stage.LANGUAGE)),
+}  # fmt: skip
+
+
+def calibration_inputs(cf: CalibrationFile, urdf_sha256: str | None) -> dict[str, dict[str, Any]]:
+    """Per stage, the calibration values its key includes: the one place that decides them.
+
+    The stages key on exactly these (so a revision re-runs a stage only when its slice changed), and
+    ``databuild calib diff`` compares them between two revisions to say which stages a fix re-runs.
+    """
+    c = cf.calib
     ft = c.force_torque
+    clock = c.clock_offsets()
     return {
-        "clock_offsets": c.clock_offsets(),
-        "depth_scales": c.depth_scales(),
-        "ft_range": list(ft.range) if ft else None,
-        "ft_zero_offset": list(ft.zero_offset) if ft else None,
+        Stage.VALIDATE.value: {"clock_offsets": clock, "ft_range": list(ft.range) if ft else None},
+        Stage.ALIGN.value: {
+            "clock_offsets": clock,
+            "depth_scales": c.depth_scales(),
+            "ft_zero_offset": list(ft.zero_offset) if ft else None,
+        },
+        Stage.KINEMATICS.value: {"urdf_sha256": urdf_sha256, "ee_frame": c.robot.ee_frame},
+        Stage.CONSISTENCY.value: {
+            "calib": {
+                "cameras": {n: cam.model_dump(mode="json") for n, cam in c.cameras.items()},
+                "gripper_marker": c.gripper_marker.model_dump(mode="json") if c.gripper_marker else None,
+                "force_torque": ft.model_dump(mode="json") if ft else None,
+            }
+        },
+        # the file itself goes into the provenance, so any revision re-assembles the processed file
+        Stage.PROCESS.value: {"calibration": cf.sha256},
     }
+
+
+def _calib_inputs(rec: Record, ctx: BuildContext, stage: Stage, urdf_sha256: str | None = None) -> dict[str, Any]:
+    return calibration_inputs(ctx.calibs.by_path(rec["calibration_path"]), urdf_sha256)[stage.value]
 
 
 # --- validate ---------------------------------------------------------------------------------
@@ -196,13 +231,8 @@ def validate(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record
     except (CalibrationError, ConfigError) as exc:
         return reject(rec, Check.CALIBRATION, str(exc))
     rec = {**rec, "calibration": cf.ref, "calibration_path": str(cf.path)}
-    cal = _calib_slice(rec, ctx)
-    inputs = {
-        "ingest": _key_of(rec, Stage.INGEST),
-        "spec": ctx.spec_sha256,
-        "clock_offsets": cal["clock_offsets"],
-        "ft_range": cal["ft_range"],
-    }
+    cal = _calib_inputs(rec, ctx, Stage.VALIDATE)
+    inputs = {"ingest": _key_of(rec, Stage.INGEST), "spec": ctx.spec_sha256, **cal}
     key = stage_key(Stage.VALIDATE.value, validate_mod.STAGE_VERSION, ctx.cfg.slice("validation"), inputs)
 
     def compute(_: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -248,14 +278,8 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     if _rejected(rec):
         return rec
     t0 = time.perf_counter()
-    cal = _calib_slice(rec, ctx)
-    inputs = {
-        "ingest": _key_of(rec, Stage.INGEST),
-        "required": list(ctx.spec.required),
-        "clock_offsets": cal["clock_offsets"],
-        "depth_scales": cal["depth_scales"],
-        "ft_zero_offset": cal["ft_zero_offset"],
-    }
+    cal = _calib_inputs(rec, ctx, Stage.ALIGN)
+    inputs = {"ingest": _key_of(rec, Stage.INGEST), "required": list(ctx.spec.required), **cal}
     key = stage_key(Stage.ALIGN.value, align_mod.STAGE_VERSION, ctx.cfg.slice("alignment"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -299,12 +323,8 @@ def kinematics(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Reco
     except ConfigError as exc:
         return reject(rec, Check.ROBOT, str(exc))
     urdf_sha = file_sha256(urdf, ctx.cache.root / "fingerprints")
-    inputs = {
-        "align": _key_of(rec, Stage.ALIGN),
-        "urdf_sha256": urdf_sha,
-        "ee_frame": calib.robot.ee_frame,
-        "robot_conf": robot_sha,
-    }
+    cal = _calib_inputs(rec, ctx, Stage.KINEMATICS, urdf_sha)
+    inputs = {"align": _key_of(rec, Stage.ALIGN), "robot_conf": robot_sha, **cal}
     key = stage_key(Stage.KINEMATICS.value, derive_mod.STAGE_VERSION, ctx.cfg.slice("kinematics", "features"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -345,13 +365,9 @@ def consistency(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Rec
         return rec
     t0 = time.perf_counter()
     calib = ctx.calibs.by_path(rec["calibration_path"]).calib
-    calib_slice = {
-        "cameras": {n: c.model_dump(mode="json") for n, c in calib.cameras.items()},
-        "gripper_marker": calib.gripper_marker.model_dump(mode="json") if calib.gripper_marker else None,
-    }
-    calib_slice["force_torque"] = calib.force_torque.model_dump(mode="json") if calib.force_torque else None
     # the kinematics key covers the URDF, the robot conf and the grasp events (features slice) the checks use
-    inputs = {"align": _key_of(rec, Stage.ALIGN), "kinematics": _key_of(rec, Stage.KINEMATICS), "calib": calib_slice}
+    upstream = {"align": _key_of(rec, Stage.ALIGN), "kinematics": _key_of(rec, Stage.KINEMATICS)}
+    inputs = {**upstream, **_calib_inputs(rec, ctx, Stage.CONSISTENCY)}
     key = stage_key(Stage.CONSISTENCY.value, consistency_mod.STAGE_VERSION, ctx.cfg.slice("consistency"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -499,7 +515,7 @@ def process(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
     stages = (Stage.INGEST, Stage.VALIDATE, Stage.ALIGN, Stage.KINEMATICS, Stage.CONSISTENCY, Stage.LANGUAGE)
     upstream = {s.value: _key_of(rec, s) for s in stages}
     # the calibration ref goes into the provenance, so a revision that changes nothing upstream still re-assembles
-    inputs = {**upstream, "spec": ctx.spec_sha256, "calibration": rec["calibration"]["sha256"]}
+    inputs = {**upstream, "spec": ctx.spec_sha256, **_calib_inputs(rec, ctx, Stage.PROCESS)}
     key = stage_key(Stage.PROCESS.value, PROCESS_VERSION, {}, inputs)
     eid = rec["episode_id"]
 

@@ -83,9 +83,8 @@ def choose_version(root: Path, configured: str, content_key: str, *, explicit: b
     """
     if semver(configured) is None:
         raise VersionError(f"export version {configured!r} is not x.y.z (TFDS needs that form); fix export.version")
-    versions = published_versions(root)
     if explicit:
-        if configured in versions:
+        if (root / configured).exists():
             if content_key_of(root / configured) == content_key:
                 return configured, True
             raise VersionError(
@@ -96,15 +95,12 @@ def choose_version(root: Path, configured: str, content_key: str, *, explicit: b
     latest = latest_version(root)
     if latest is not None and content_key_of(root / latest) == content_key:
         return latest, True
-    if configured not in versions and not (root / configured).exists():
+    if not (root / configured).exists():
         return configured, False
     major, minor, _ = semver(configured) or (0, 0, 0)
-    patch = max((semver(v) or (0, 0, 0))[2] for v in versions if (semver(v) or ())[:2] == (major, minor))
-    candidate = f"{major}.{minor}.{patch + 1}"
-    while (root / candidate).exists():  # a directory without a manifest: never overwrite it
-        patch += 1
-        candidate = f"{major}.{minor}.{patch + 1}"
-    return candidate, False
+    taken = [semver(p.name) for p in root.iterdir() if semver(p.name)]  # with a manifest or not: never reused
+    patch = max(v[2] for v in taken if v is not None and v[:2] == (major, minor))
+    return f"{major}.{minor}.{patch + 1}", False
 
 
 def file_digest(path: Path) -> str:

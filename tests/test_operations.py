@@ -17,6 +17,8 @@ import yaml
 from conftest import TEST_PIPELINE
 
 from flows.build import run_build
+from flows.calib_diff import calib_diff
+from flows.context import load_context
 from flows.publish import LATEST, VersionError, content_digests, file_digest
 from tasks.build_lock import BuildLockedError
 from tasks.raw_format import read_raw_episode, write_raw_episode
@@ -134,9 +136,15 @@ def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: d
     cam = data["cameras"]["rgb_primary"]
     cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
     (calib / "rig-a" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
-    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     rig_a = {e["episode_id"] for e in base["report"]["episodes"] if e["calibration"]["rig_id"] == "rig-a"}
     assert rig_a and len(rig_a) < 8
+    predicted = calib_diff(load_context(sim / "raw", calib, out, TEST_PIPELINE))
+    assert {e["episode_id"] for e in predicted["episodes"]} == rig_a and predicted["unchanged"] == 8 - len(rig_a)
+    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
+    ran = {e["episode_id"]: [s for s in PER_EPISODE if not e["stages"][s]["cached"]] for e in rep["episodes"]}
+    assert {e["episode_id"]: e["stages"] for e in predicted["episodes"]} == {k: v for k, v in ran.items() if v}
+    assert predicted["episodes"][0]["changed"]["align"] == ["clock_offsets.rgb_primary"]
+    assert predicted["episodes"][0]["from"] == "2026-12-01 revision 1"
     assert rep["recomputed"] == {
         "validate": {"calibration changed": len(rig_a)},
         "align": {"calibration changed": len(rig_a)},
@@ -258,3 +266,38 @@ def test_dask_local_cluster_build_equals_the_local_build(sim: Path, base: dict, 
 
 def _counts_computed(rep: dict) -> dict[str, int]:
     return {s: rep["stages"][s]["computed"] for s in PER_EPISODE}
+
+
+def test_calib_diff_of_an_extrinsics_fix_names_only_the_checks(sim: Path, base: dict, tmp_path: Path):
+    """A camera moved (T_base_camera): consistency and the processed file re-run; alignment and FK stay cached."""
+    out = _fork(base, tmp_path)
+    calib = tmp_path / "calib"
+    shutil.copytree(sim / "calib", calib)
+    src = sorted((calib / "rig-b").glob("*.yaml"))[0]
+    data = yaml.safe_load(src.read_text())
+    data["revision"] = int(data["revision"]) + 1
+    data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
+    (calib / "rig-b" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    cli = subprocess.run(
+        [sys.executable, "-m", "flows.cli", "calib", "diff", "--raw", str(sim / "raw"), "--calib", str(calib),
+         "--out", str(out), "--config", str(TEST_PIPELINE), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert cli.returncode == 0, cli.stderr
+    predicted = json.loads(cli.stdout)
+    rig_b = {e["episode_id"] for e in base["report"]["episodes"] if e["calibration"]["rig_id"] == "rig-b"}
+    assert {e["episode_id"] for e in predicted["episodes"]} == rig_b
+    assert {tuple(e["stages"]) for e in predicted["episodes"]} == {("consistency", "process")}
+    assert predicted["stages"] == {"consistency": len(rig_b), "process": len(rig_b)}
+    assert {e["changed"]["consistency"][0] for e in predicted["episodes"]} == {
+        "calib.cameras.rgb_primary.T_base_camera"
+    }
+    rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
+    ran = {e["episode_id"]: [s for s in PER_EPISODE if not e["stages"][s]["cached"]] for e in rep["episodes"]}
+    assert {k: v for k, v in ran.items() if v} == {e: ["consistency", "process"] for e in rig_b}
+    none = subprocess.run(
+        [sys.executable, "-m", "flows.cli", "calib", "diff", "--raw", str(sim / "raw"), "--calib", str(calib),
+         "--out", str(out), "--config", str(TEST_PIPELINE)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert none.returncode == 0 and "0 episodes change, 8 keep their calibration; re-runs: none" in none.stdout

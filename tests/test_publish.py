@@ -1,0 +1,95 @@
+"""Export versions: chosen by content, never rewritten; the manifest; leftovers of killed builds."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from flows.publish import (
+    LATEST,
+    VersionError,
+    choose_version,
+    clean_leftovers,
+    content_digests,
+    publish,
+    write_manifest,
+)
+
+
+def _published(root: Path, version: str, key: str, files: dict[str, bytes] | None = None) -> Path:
+    staging = root / f".staging-{version}"
+    staging.mkdir(parents=True)
+    for rel, data in (files or {"stats.json": b"{}"}).items():
+        (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+        (staging / rel).write_bytes(data)
+    write_manifest(staging, key, {"version": version})
+    publish(staging, root / version)
+    return root / version
+
+
+def test_first_then_unchanged_then_next_patch(tmp_path: Path):
+    assert choose_version(tmp_path, "0.1.0", "k1", explicit=False) == ("0.1.0", False)
+    _published(tmp_path, "0.1.0", "k1")
+    assert (tmp_path / LATEST).read_text() == "0.1.0\n"
+    assert choose_version(tmp_path, "0.1.0", "k1", explicit=False) == ("0.1.0", True)
+    assert choose_version(tmp_path, "0.1.0", "k2", explicit=False) == ("0.1.1", False)
+    _published(tmp_path, "0.1.1", "k2")
+    assert choose_version(tmp_path, "0.1.0", "k3", explicit=False) == ("0.1.2", False)
+    # content equal to an older version but not to LATEST is new content for LATEST's readers
+    assert choose_version(tmp_path, "0.1.0", "k1", explicit=False) == ("0.1.2", False)
+    assert choose_version(tmp_path, "0.2.0", "k3", explicit=False) == ("0.2.0", False)
+
+
+def test_a_version_directory_without_manifest_is_never_reused(tmp_path: Path):
+    (tmp_path / "0.1.0").mkdir()  # an export of a release before manifests
+    (tmp_path / LATEST).write_text("0.1.0\n")
+    assert choose_version(tmp_path, "0.1.0", "k", explicit=False) == ("0.1.1", False)
+    with pytest.raises(VersionError, match="0.1.0 is already published"):
+        choose_version(tmp_path, "0.1.0", "k", explicit=True)
+
+
+def test_explicit_version(tmp_path: Path):
+    _published(tmp_path, "0.1.0", "k1")
+    assert choose_version(tmp_path, "0.1.0", "k1", explicit=True) == ("0.1.0", True)
+    assert choose_version(tmp_path, "0.5.0", "k2", explicit=True) == ("0.5.0", False)
+    with pytest.raises(VersionError, match=r"0\.1\.0 is already published .* never rewritten"):
+        choose_version(tmp_path, "0.1.0", "k2", explicit=True)
+    with pytest.raises(VersionError, match="not x.y.z"):
+        choose_version(tmp_path, "nightly", "k2", explicit=False)
+
+
+def test_publish_never_replaces_a_version(tmp_path: Path):
+    v = _published(tmp_path, "0.1.0", "k1", {"a.txt": b"one"})
+    staging = tmp_path / ".staging-again"
+    staging.mkdir()
+    (staging / "a.txt").write_bytes(b"two")
+    with pytest.raises(VersionError, match="never rewritten"):
+        publish(staging, v)
+    assert (v / "a.txt").read_bytes() == b"one" and staging.is_dir()
+
+
+def test_manifest_lists_every_file_and_leaves_out_the_volatile_ones(tmp_path: Path):
+    files = {"hdf5/train/e1.h5": b"x" * 10, "report.json": b"{}", "stats.json": b"{\"n\": 1}"}
+    v = _published(tmp_path, "0.1.0", "k1", files)
+    manifest = json.loads((v / "manifest.json").read_text())
+    assert set(manifest["files"]) == set(files)
+    assert manifest["files"]["hdf5/train/e1.h5"] == {"sha256": hashlib.sha256(b"x" * 10).hexdigest(), "bytes": 10}
+    assert set(content_digests(v)) == {"hdf5/train/e1.h5", "stats.json"}
+
+
+def test_clean_leftovers_removes_only_what_killed_builds_leave(tmp_path: Path):
+    keep = [tmp_path / "export/ds/0.1.0/stats.json", tmp_path / "cache/align/ab/abc123/record.json",
+            tmp_path / "processed/e1.h5", tmp_path / "export/ds/LATEST"]  # fmt: skip
+    gone = [tmp_path / "export/ds/.staging-0.1.1-1234/stats.json", tmp_path / "cache/align/ab/.build-abc-1-2/x.h5",
+            tmp_path / "processed/.e2.h5.tmp-99", tmp_path / "export/ds/.LATEST.tmp-1-2",
+            tmp_path / "state/.episodes.json.tmp-5-6"]  # fmt: skip
+    for p in keep + gone:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"1")
+    removed = clean_leftovers(tmp_path)
+    assert all(p.exists() for p in keep)
+    assert not any(p.exists() for p in gone)
+    assert len(removed) == len(gone)
