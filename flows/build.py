@@ -21,6 +21,7 @@ from flows.progress import EpisodeProgress, publish_outcomes
 from flows.publish import clean_leftovers
 from tasks.build_lock import BuildLock
 from tasks.config import RunnerConfig
+from tasks.disk_space import DiskFullError, disk_full
 from tasks.vocab import Check
 
 Record = dict[str, Any]
@@ -37,6 +38,9 @@ def _guarded(stage: str, rec: Record, ctx: BuildContext, memo: episode_stages.Me
     try:
         return fn(rec, ctx, memo)
     except Exception as exc:  # noqa: BLE001 - one bad episode never stops the build
+        full = disk_full(exc, ctx.out_root)
+        if full is not None:  # not this episode's fault: stop the build rather than publish without it
+            raise full from exc
         get_run_logger().error("stage %s failed on %s:\n%s", stage, rec["file"], traceback.format_exc())
         return episode_stages.reject(
             rec, Check.INTERNAL, f"unexpected error in stage {stage}: {type(exc).__name__}: {exc}"
@@ -80,6 +84,9 @@ def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
     state = future.state
     if state.is_completed():
         return future.result()
+    exc = future.result(raise_on_failure=False) if state.is_failed() else None
+    if isinstance(exc, BaseException) and isinstance(exc, DiskFullError):
+        raise exc
     why = f"task run ended {state.name}: {state.message}"
     return [episode_stages.reject(r, Check.INTERNAL, why) for r in batch]
 
@@ -139,7 +146,13 @@ def build_dataset(
         log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
         settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
         name = dataset or ctx.cfg.export.dataset
-        report = assemble_task(settled, ctx, name, version or ctx.cfg.export.version, version is not None, started)
+        try:
+            report = assemble_task(settled, ctx, name, version or ctx.cfg.export.version, version is not None, started)
+        except OSError as exc:
+            full = disk_full(exc, ctx.out_root)
+            if full is None:
+                raise
+            raise full from exc
     published = Path(out_root) / "export" / report["dataset"] / report["version"]
     publish_outcomes(report, card_summary(published))
     log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))

@@ -22,6 +22,7 @@ from typing import Any
 
 from flows.faults import crash_point
 from tasks.atomic import canonical_json, write_json_atomic
+from tasks.disk_space import ensure_space
 
 RECORD = "record.json"
 
@@ -73,8 +74,9 @@ def file_sha256(path: Path, memo_dir: Path | None = None) -> str:
 class StageCache:
     """The cache under ``<out_root>/cache``."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, min_free_bytes: int = 0):
         self.root = root
+        self.min_free_bytes = min_free_bytes  # a stage run refuses to start below this much free space
 
     def dir(self, stage: str, key: str) -> Path:
         """Directory of one stage run's outputs."""
@@ -126,6 +128,7 @@ def run_cached(
     hit = cache.lookup(stage, key)
     if hit is not None:
         return hit, True
+    ensure_space(cache.root, cache.min_free_bytes, f"stage {stage}'s outputs in {cache.dir(stage, key)}")
     with cache.build(stage, key) as d:
         outputs, info = compute(d)
         record = {"stage": stage, "key": key, "outputs": outputs, "info": info}

@@ -143,13 +143,14 @@ def _build(args: argparse.Namespace) -> int:
     from flows.build import run_build
     from flows.dataset_stages import VerifyError
     from flows.publish import VersionError
+    from tasks.disk_space import DiskFullError
 
     t0 = time.perf_counter()
     try:
         report = run_build(
             args.raw, args.calib, args.out, args.config, args.dataset, args.version, progress_bars=sys.stderr.isatty()
         )
-    except (VerifyError, VersionError) as exc:
+    except (VerifyError, VersionError, BuildError, DiskFullError) as exc:
         return _fail(str(exc))
     finally:
         lock.__exit__(None, None, None)

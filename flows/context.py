@@ -35,7 +35,7 @@ class BuildContext:
     @property
     def cache(self) -> StageCache:
         """The stage cache under the output root."""
-        return StageCache(self.out_root / "cache")
+        return StageCache(self.out_root / "cache", min_free_bytes=self.cfg.runner.min_free_mb * 2**20)
 
     @property
     def conf_root(self) -> Path:

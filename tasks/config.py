@@ -188,6 +188,12 @@ class RunnerConfig(_Strict):
     episodes_per_task: int = Field(
         1, ge=1, description="episodes one task run carries through every per-episode stage (batches for Dask)"
     )
+    min_free_mb: int = Field(
+        1024,
+        ge=0,
+        description="a stage run refuses to start (the build stops, nothing published) when the output root's "
+        "filesystem has less free space than this; HDF5 can crash on a write that meets a full disk",
+    )
     isolate: bool = Field(
         True,
         description="the RLDS writer and the verify loaders in processes of their own, so tensorflow and torch "
