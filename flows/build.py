@@ -144,7 +144,9 @@ def build_dataset(
         batches = _batches(records, runner.episodes_per_task)
         fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
         log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
+        t_fan = time.perf_counter()
         settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
+        t_fan = time.perf_counter() - t_fan
         name = dataset or ctx.cfg.export.dataset
         try:
             report = assemble_task(settled, ctx, name, version or ctx.cfg.export.version, version is not None, started)
@@ -153,6 +155,7 @@ def build_dataset(
             if full is None:
                 raise
             raise full from exc
+    report["timing"] = {"episodes_s": round(t_fan, 3), "total_s": round(time.perf_counter() - started, 3)}
     published = Path(out_root) / "export" / report["dataset"] / report["version"]
     publish_outcomes(report, card_summary(published))
     log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))
