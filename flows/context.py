@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,8 @@ from tasks.calibration import CalibrationIndex, index_calibrations
 from tasks.config import ConfigError, PipelineConfig, load_pipeline_config, load_yaml
 from tasks.modality_spec import ModalitySpec, load_modality_spec
 from tasks.paths import CONF_ROOT
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
 class BuildError(RuntimeError):
@@ -63,6 +66,11 @@ class BuildContext:
 
     def robot_conf(self, robot: str) -> tuple[dict[str, Any], str]:
         """``<robots_dir>/<robot>/robot.yaml`` (or ``<robots_dir>/<robot>.yaml``) and its sha256."""
+        if not _SAFE_NAME.match(robot):  # a name from the data never becomes a path outside robots_dir
+            raise ConfigError(
+                f"metadata robot {robot!r} is not a plain name (letters, digits, '.', '_', '-'); "
+                "write the embodiment id of conf/robots/<robot>"
+            )
         rel = (Path(self.cfg.robots_dir) / robot / "robot.yaml", Path(self.cfg.robots_dir) / f"{robot}.yaml")
         found = conf_file(self.conf_dirs, *rel)
         if found is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,11 +36,17 @@ class RawEpisodeError(Exception):
 
 
 def _py(value: Any) -> Any:
-    """HDF5 attribute value -> plain JSON-able Python."""
+    """HDF5 attribute value -> plain JSON-able Python (text that is not UTF-8 gets U+FFFD)."""
     if isinstance(value, bytes):
         return value.decode("utf-8", errors="replace")
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:  # h5py hands back invalid UTF-8 as lone surrogates, which nothing can write
+            return value.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="replace")
+        return value
     if isinstance(value, np.ndarray):
-        return [_py(v) for v in value.tolist()] if value.dtype == object else value.tolist()
+        return [_py(v) for v in value.tolist()] if value.dtype.kind in "OS" else value.tolist()
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, list):
@@ -64,50 +71,151 @@ def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) 
     return np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
 
 
+_VLEN_CLASS = 9  # datatype message class of variable-length types (HDF5 file format spec, datatype message)
+
+
+def _corrupt_type(type_id: h5py.h5t.TypeID) -> bool:
+    """A variable-length type (at any depth) whose kind is a reserved value: a corrupt datatype message.
+
+    libhdf5 (1.14) converts such a type with its write callback and segfaults, which no ``except`` can
+    catch, so the reader checks every type before it reads data of it. ``H5Tencode`` gives the datatype
+    message after a 2-byte prefix: bits 0-3 of its byte 0 are the class, of byte 1 the variable-length kind
+    (0 sequence, 1 string; 2-15 reserved).
+    """
+    msg = type_id.encode()[2:]
+    if msg[0] & 0x0F == _VLEN_CLASS:
+        kind = msg[1] & 0x0F
+        return kind > 1 or (kind == 0 and _corrupt_type(type_id.get_super()))
+    if isinstance(type_id, h5py.h5t.TypeCompoundID):
+        return any(_corrupt_type(type_id.get_member_type(i)) for i in range(type_id.get_nmembers()))
+    if isinstance(type_id, h5py.h5t.TypeArrayID):
+        return _corrupt_type(type_id.get_super())
+    return False
+
+
+def _check_type(path: Path, key: str, type_id: h5py.h5t.TypeID) -> None:
+    if _corrupt_type(type_id):
+        raise RawEpisodeError(path, Check.READABLE, [f"{key} has a corrupt datatype; re-copy it from the rig"])
+
+
+def _read(path: Path, key: str, dset: h5py.Dataset) -> Any:
+    """``dset[()]``, once its datatype is safe to read; a shape too large to hold is an error, not a crash."""
+    _check_type(path, key, dset.id.get_type())
+    try:
+        return dset[()]
+    except MemoryError as exc:  # a corrupt dataspace can claim terabytes
+        raise RawEpisodeError(
+            path, Check.READABLE, [f"{key} claims shape {dset.shape}, too large to read; re-copy it from the rig"]
+        ) from exc
+
+
+def _attrs(path: Path, owner: str, obj: h5py.Group | h5py.File) -> dict[str, Any]:
+    """Every attribute of ``obj`` as plain Python, once its datatype is safe to read."""
+    out = {}
+    for name in obj.attrs:
+        _check_type(path, f"{owner} attr {name!r}", obj.attrs.get_id(name).get_type())
+        out[name] = _py(obj.attrs[name])
+    return out
+
+
+#: Positive finite ``rate_hz`` the time bases can use: a period of 1 ns up to ~31 years, in int64 ns.
+_RATE_RANGE_HZ = (1e-9, 1e9)
+
+
+def _dataset(path: Path, group: h5py.Group, key: str, member: str) -> h5py.Dataset:
+    if member not in group:
+        raise RawEpisodeError(path, Check.READABLE, [f"{key}/{member} is missing; every stream needs it"])
+    obj = group[member]
+    if not isinstance(obj, h5py.Dataset):
+        raise RawEpisodeError(path, Check.READABLE, [f"{key}/{member} is not a dataset; re-export the stream"])
+    return obj
+
+
+def _timestamps(path: Path, key: str, dset: h5py.Dataset) -> np.ndarray:
+    if dset.ndim != 1 or not np.issubdtype(dset.dtype, np.integer):
+        raise RawEpisodeError(path, Check.READABLE, [f"{key} must be int64 (N,), got {dset.dtype} {dset.shape}"])
+    return np.asarray(_read(path, key, dset)).astype(np.int64)
+
+
+def _check_attrs(path: Path, key: str, attrs: dict[str, Any]) -> Encoding:
+    """The stream attributes later stages compute with (contract 1.1); return the image encoding."""
+    problems = []
+    rate = attrs.get("rate_hz")
+    if rate is not None:
+        if isinstance(rate, bool) or not isinstance(rate, int | float):
+            problems.append(f"{key} attr 'rate_hz' is {rate!r}; write the nominal rate as a number of Hz")
+        elif math.isfinite(rate) and rate > 0 and not _RATE_RANGE_HZ[0] <= rate <= _RATE_RANGE_HZ[1]:
+            problems.append(
+                f"{key} attr 'rate_hz' is {rate!r} Hz, outside [{_RATE_RANGE_HZ[0]:g}, {_RATE_RANGE_HZ[1]:g}] "
+                f"(timestamps are int64 ns); fix the recorder's rate"
+            )
+    scale = attrs.get("depth_scale")
+    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, int | float)):
+        problems.append(f"{key} attr 'depth_scale' is {scale!r}; write the metres per unit as a number")
+    names = attrs.get("names")
+    if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+        problems.append(f"{key} attr 'names' is {names!r}; write one string per column")
+    encoding = attrs.get("encoding", Encoding.RAW.value)
+    known = [e.value for e in Encoding]
+    if not isinstance(encoding, str) or encoding not in known:
+        problems.append(f"{key} attr 'encoding' is {encoding!r}, expected one of {known}")
+    if problems:
+        raise RawEpisodeError(path, Check.READABLE, problems)
+    return Encoding(encoding)
+
+
+def _read_data(path: Path, key: str, dset: h5py.Dataset, encoding: Encoding, n: int) -> np.ndarray:
+    """The ``n`` samples of a stream's data, decoded; layout and length checked before anything is read."""
+    if encoding != Encoding.RAW and dset.ndim != 1:
+        raise RawEpisodeError(
+            path, Check.READABLE, [f"{key} must be (N,) {encoding.value} blobs, got shape {dset.shape}"]
+        )
+    if dset.ndim == 0 or (encoding == Encoding.RAW and dset.dtype.kind not in "biuf"):
+        raise RawEpisodeError(
+            path,
+            Check.READABLE,
+            [
+                f"{key} is {dset.dtype} {dset.shape}, which encoding 'raw' cannot hold: write numbers, first axis "
+                f"= samples (images uint8 (N,H,W,3), depth uint16 (N,H,W)), or set 'encoding' to the frames' format"
+            ],
+        )
+    if dset.shape[0] != n:
+        raise RawEpisodeError(path, Check.READABLE, [f"{key} has {dset.shape[0]} samples but timestamps_ns has {n}"])
+    if encoding != Encoding.RAW:
+        return _decode_frames(path, key, _read(path, key, dset), encoding)
+    if n > 0 and dset.size == 0:
+        raise RawEpisodeError(path, Check.READABLE, [f"{key} has {n} samples of shape {dset.shape[1:]}: no values"])
+    return np.asarray(_read(path, key, dset))
+
+
 def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> Stream:
     key = f"/{kind.value}/{name}"
-    for member in ("data", "timestamps_ns"):
-        if member not in group:
-            raise RawEpisodeError(path, Check.READABLE, [f"{key}/{member} is missing; every stream needs it"])
-    attrs = {k: _py(v) for k, v in group.attrs.items()}
-    ts = np.asarray(group["timestamps_ns"][()])
-    if ts.ndim != 1 or not np.issubdtype(ts.dtype, np.integer):
-        raise RawEpisodeError(
-            path, Check.READABLE, [f"{key}/timestamps_ns must be int64 (N,), got {ts.dtype} {ts.shape}"]
-        )
+    data_set = _dataset(path, group, key, "data")
+    ts = _timestamps(path, f"{key}/timestamps_ns", _dataset(path, group, key, "timestamps_ns"))
+    attrs = _attrs(path, key, group)
     dev = None
     if "device_timestamps_ns" in group:
-        dev = np.asarray(group["device_timestamps_ns"][()]).astype(np.int64)
+        dev_key = f"{key}/device_timestamps_ns"
+        dev = _timestamps(path, dev_key, _dataset(path, group, key, "device_timestamps_ns"))
         if dev.shape != ts.shape:
             raise RawEpisodeError(
-                path,
-                Check.READABLE,
-                [f"{key}/device_timestamps_ns has {dev.shape[0]} samples, timestamps_ns {ts.shape[0]}"],
+                path, Check.READABLE, [f"{dev_key} has {dev.shape[0]} samples, timestamps_ns {ts.shape[0]}"]
             )
-    dset = group["data"]
-    encoding = Encoding(attrs.get("encoding", Encoding.RAW.value))
-    if encoding == Encoding.RAW:
-        data = np.asarray(dset[()])
-    else:
-        data = _decode_frames(path, f"{key}/data", dset[()], encoding)
+    data = _read_data(path, f"{key}/data", data_set, _check_attrs(path, key, attrs), ts.shape[0])
     if data.ndim == 4 and data.shape[-1] == 4:
         data = data[..., :3]  # PNG with alpha: the contract has no alpha channel
     if attrs.get("color_order", ColorOrder.RGB.value) == ColorOrder.BGR.value and data.ndim == 4:
         data = data[..., ::-1]  # OpenCV rigs write BGR; the pipeline is RGB everywhere
     data = np.ascontiguousarray(data)
-    if data.shape[0] != ts.shape[0]:
-        raise RawEpisodeError(
-            path, Check.READABLE, [f"{key}/data has {data.shape[0]} samples but timestamps_ns has {ts.shape[0]}"]
-        )
-    return Stream(
-        name=name, kind=kind, data=data, timestamps_ns=ts.astype(np.int64), device_timestamps_ns=dev, attrs=attrs
-    )
+    return Stream(name=name, kind=kind, data=data, timestamps_ns=ts, device_timestamps_ns=dev, attrs=attrs)
 
 
 def _read_metadata(path: Path, f: h5py.File) -> dict[str, Any]:
     if "metadata" not in f:
         raise RawEpisodeError(path, Check.METADATA, ["/metadata is missing; write the JSON object of contract 1.1"])
-    raw = f["metadata"][()]
+    if not isinstance(f["metadata"], h5py.Dataset):
+        raise RawEpisodeError(path, Check.METADATA, ["/metadata is not a dataset; write it as contract 1.1 says"])
+    raw = _read(path, "/metadata", f["metadata"])
     text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else str(raw)
     try:
         meta = json.loads(text)
@@ -115,8 +223,16 @@ def _read_metadata(path: Path, f: h5py.File) -> dict[str, Any]:
         raise RawEpisodeError(
             path, Check.METADATA, [f"/metadata is not valid JSON ({exc.msg} at char {exc.pos})"]
         ) from exc
+    except (RecursionError, ValueError) as exc:  # nested too deeply; an integer past Python's digit limit
+        raise RawEpisodeError(path, Check.METADATA, [f"/metadata cannot be parsed as JSON ({exc})"]) from exc
     if not isinstance(meta, dict):
         raise RawEpisodeError(path, Check.METADATA, ["/metadata must be a JSON object"])
+    try:
+        json.dumps(meta, ensure_ascii=False).encode("utf-8")
+    except UnicodeEncodeError as exc:  # JSON allows "\ud800"; UTF-8, and so every record written from it, does not
+        raise RawEpisodeError(
+            path, Check.METADATA, ["/metadata holds a lone surrogate escape (e.g. \\ud800), not text; write UTF-8"]
+        ) from exc
     missing = [k for k in META_REQUIRED if k not in meta]
     if missing:
         raise RawEpisodeError(
@@ -162,14 +278,15 @@ def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
     with _readable(path), h5py.File(path, "r") as f:
         meta = _read_metadata(path, f)
         check_episode_id(path, meta)
-        return meta, str(_py(f.attrs.get("language_instruction", "")))
+        return meta, str(_attrs(path, "root", f).get("language_instruction", ""))
 
 
 def read_raw_episode(path: Path) -> RawEpisode:
     """Read a raw episode file; raise RawEpisodeError for anything that makes it unusable."""
     with _readable(path):
         with h5py.File(path, "r") as f:
-            fmt = _py(f.attrs.get("format"))
+            root_attrs = _attrs(path, "root", f)
+            fmt = root_attrs.get("format")
             if fmt != RAW_FORMAT:
                 raise RawEpisodeError(path, Check.READABLE, [f"root attr 'format' is {fmt!r}, expected '{RAW_FORMAT}'"])
             meta = _read_metadata(path, f)
@@ -179,9 +296,15 @@ def read_raw_episode(path: Path) -> RawEpisode:
                 if kind.value not in f:
                     continue
                 for name, group in f[kind.value].items():
+                    if not isinstance(name, str):  # h5py hands back a name that is not UTF-8 as bytes
+                        raise RawEpisodeError(
+                            path,
+                            Check.READABLE,
+                            [f"/{kind.value} has a stream named {name!r}, not UTF-8; re-copy it from the rig"],
+                        )
                     if isinstance(group, h5py.Group):
                         found[name] = _read_stream(path, group, kind, name)
-            instruction = _py(f.attrs.get("language_instruction", ""))
+            instruction = root_attrs.get("language_instruction", "")
     return RawEpisode(
         episode_id=eid,
         source=str(path),

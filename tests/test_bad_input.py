@@ -308,3 +308,17 @@ def test_truncated_raw_file_rejects_only_that_episode(sim: Path, clean: dict, pi
         assert _counts(rep, stage) == (0, 5), stage
     assert not (out / "processed" / "sim-e0004.h5").exists()
     _assert_untouched(clean, out, rep, affected={"sim-e0004"})
+
+
+def test_a_robot_name_from_the_data_never_becomes_a_path(tmp_path: Path):
+    from flows.context import load_context
+    from tasks.config import ConfigError
+    from tasks.paths import DEFAULT_PIPELINE
+
+    for d in ("raw", "calib"):
+        (tmp_path / d).mkdir()
+    ctx = load_context(tmp_path / "raw", tmp_path / "calib", tmp_path / "out", DEFAULT_PIPELINE)
+    assert ctx.robot_conf("panda")[0]
+    for bad in ("../../etc/passwd", "/etc", "panda/../../x", ".hidden", ""):
+        with pytest.raises(ConfigError, match="is not a plain name"):
+            ctx.robot_conf(bad)

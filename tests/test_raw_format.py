@@ -1,3 +1,6 @@
+import struct
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -5,7 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from tasks.raw_format import RawEpisodeError, read_raw_episode, write_raw_episode
+from tasks.atomic import canonical_json
+from tasks.raw_format import RawEpisodeError, read_episode_header, read_raw_episode, write_raw_episode
 from tasks.vocab import Check
 from tests.factories import make_episode
 
@@ -136,3 +140,203 @@ def test_write_is_atomic_no_partial_file_on_failure(tmp_path: Path):
     with pytest.raises(ValueError):
         write_raw_episode(path, replace(ep, observations={**ep.observations, "rgb_primary": bad}))
     assert list(path.parent.iterdir()) == []
+
+
+# --- what fuzzing the reader found (tests/test_raw_fuzz.py): each a RawEpisodeError, never a crash -------------
+
+
+def _written(tmp_path: Path, ep=None) -> Path:
+    path = tmp_path / "s" / "ep-0001.h5"
+    write_raw_episode(path, ep or make_episode())
+    return path
+
+
+def _rejected(path: Path, match: str, check: Check = Check.READABLE) -> RawEpisodeError:
+    with pytest.raises(RawEpisodeError, match=match) as e:
+        read_raw_episode(path)
+    assert e.value.check == check and str(e.value).startswith(f"{path}: ")
+    return e.value
+
+
+def _replace(f: h5py.File, key: str, value) -> None:
+    del f[key]
+    f[key] = value
+
+
+def test_stream_name_that_is_not_utf8(tmp_path: Path):
+    # h5py hands such a name back as bytes, which every later JSON record and HDF5 key chokes on
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["observations"].move("gripper_width", b"gripper\xff")
+    _rejected(path, r"/observations has a stream named b'gripper\\xff', not UTF-8")
+
+
+@pytest.mark.parametrize(
+    ("member", "value"),
+    [
+        ("device_timestamps_ns", np.int64(5)),  # was an IndexError while writing the length message
+        ("device_timestamps_ns", np.full(60, np.nan)),  # was cast to int64 garbage
+        ("timestamps_ns", np.zeros((60, 1), np.int64)),
+    ],
+)
+def test_timestamps_that_are_not_int64_vectors(tmp_path: Path, member: str, value):
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        g = f["observations/rgb_primary"]
+        if member in g:
+            del g[member]
+        g[member] = value
+    _rejected(path, rf"/observations/rgb_primary/{member} must be int64 \(N,\)")
+
+
+@pytest.mark.parametrize(
+    ("stream", "attr", "value"),
+    [
+        ("joint_positions", "rate_hz", "fast"),  # validation's float() raised ValueError
+        ("joint_positions", "rate_hz", 1 + 2j),
+        ("joint_positions", "rate_hz", np.array([100.0, 100.0])),
+        ("joint_positions", "rate_hz", 3e9),  # a period that rounds to 0 ns: ZeroDivisionError in validation
+        ("joint_positions", "rate_hz", 1e-320),  # a period past float range: OverflowError in validation
+        ("force_torque", "names", 7),  # the saturation check's len(names) raised TypeError
+        ("depth_primary", "depth_scale", "mm"),  # alignment's float() raised ValueError
+        ("rgb_primary", "encoding", "gif"),  # was "not a readable HDF5 episode (ValueError ...)"
+    ],
+)
+def test_stream_attrs_later_stages_compute_with(tmp_path: Path, stream: str, attr: str, value):
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        f[f"observations/{stream}"].attrs[attr] = value
+    _rejected(path, rf"/observations/{stream} attr '{attr}' is ")
+
+
+def test_names_as_fixed_length_bytes_read_as_text(tmp_path: Path):
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["observations/force_torque"].attrs["names"] = np.array([b"fx", b"fy", b"fz", b"tx", b"ty", b"tz"])
+    assert read_raw_episode(path).observations["force_torque"].attrs["names"] == ["fx", "fy", "fz", "tx", "ty", "tz"]
+
+
+def test_zero_rate_stays_undeclared_for_validation(tmp_path: Path):
+    # validation treats a rate of 0 or NaN as no rate at all (validate_timing._timing); the reader lets it through
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        f["observations/joint_positions"].attrs["rate_hz"] = 0.0
+    assert read_raw_episode(path).observations["joint_positions"].rate_hz == 0.0
+
+
+@pytest.mark.parametrize(
+    ("stream", "value", "why"),
+    [
+        # png blobs declared raw: object arrays made the black-frame check raise ValueError
+        ("rgb_primary", "png-as-raw", "encoding 'raw' cannot hold"),
+        ("force_torque", np.zeros(2000, dtype=[("a", "<i4"), ("b", "<f8")]), "encoding 'raw' cannot hold"),
+        ("force_torque", np.array([b"1.0"] * 2000), "encoding 'raw' cannot hold"),
+        ("gripper_width", np.float64(0.08), "encoding 'raw' cannot hold"),  # a scalar: IndexError before
+        ("rgb_primary", np.zeros((60, 0), np.uint8), r"has 60 samples of shape \(0,\): no values"),  # reshape error
+    ],
+)
+def test_data_validation_cannot_compute_with(tmp_path: Path, stream: str, value, why: str):
+    ep = make_episode()
+    if isinstance(value, str):
+        ep = _with_encoding(ep, "png", "rgb")
+    path = _written(tmp_path, ep)
+    with h5py.File(path, "r+") as f:
+        if isinstance(value, str):
+            f[f"observations/{stream}"].attrs["encoding"] = "raw"
+        else:
+            _replace(f, f"observations/{stream}/data", value)
+    _rejected(path, f"/observations/{stream}/data .*{why}")
+
+
+def test_text_attrs_that_are_not_utf8_read_with_replacement(tmp_path: Path):
+    # h5py returns them as lone surrogates, which made ingest's cache record (UTF-8 JSON) raise
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        f.attrs.create("language_instruction", b"pick up the \xff cup", dtype=h5py.string_dtype())
+        f["observations/rgb_primary"].attrs.create("units", b"\xc3", dtype=h5py.string_dtype())
+    ep = read_raw_episode(path)
+    assert ep.language_instruction == "pick up the \ufffd cup"
+    assert ep.observations["rgb_primary"].attrs["units"] == "\ufffd"
+    assert read_episode_header(path)[1] == "pick up the \ufffd cup"
+    canonical_json({"language_instruction": ep.language_instruction}).encode("utf-8")
+
+
+@pytest.mark.parametrize(
+    ("text", "why"),
+    [
+        ('{"episode_id": "\\ud800"}', r"holds a lone surrogate escape"),  # json.loads takes it; UTF-8 records do not
+        ("[" * 100_000 + "]" * 100_000, r"cannot be parsed as JSON \(maximum recursion depth"),  # was READABLE
+        ('{"x": 1' + "0" * 5000 + "}", r"cannot be parsed as JSON \(Exceeds the limit"),
+    ],
+)
+def test_metadata_json_python_cannot_use(tmp_path: Path, text: str, why: str):
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        del f["metadata"]
+        f.create_dataset("metadata", data=text, dtype=h5py.string_dtype())
+    _rejected(path, f"/metadata {why}", Check.METADATA)
+    with pytest.raises(RawEpisodeError, match=why):
+        read_episode_header(path)
+
+
+def test_metadata_group(tmp_path: Path):
+    path = _written(tmp_path)
+    with h5py.File(path, "r+") as f:
+        del f["metadata"]
+        f.create_group("metadata")
+    _rejected(path, "/metadata is not a dataset", Check.METADATA)
+
+
+def test_corrupt_dataspace_claiming_terabytes(tmp_path: Path):
+    # dims and maxdims of rgb_primary/data (chunked) rewritten: numpy's MemoryError escaped the reader
+    path = _written(tmp_path)
+    data = bytearray(path.read_bytes())
+    old, new = struct.pack("<4Q", 60, 8, 8, 3), struct.pack("<4Q", 60, 1, 2**40, 3)
+    at = [i for i in range(len(data) - len(old)) if data[i : i + len(old)] == old]
+    assert len(at) >= 2
+    for i in at[:2]:  # the dataspace message: current dims, then max dims
+        data[i : i + len(old)] = new
+    path.write_bytes(bytes(data))
+    _rejected(path, r"/observations/rgb_primary/data claims shape \(60, 1, 1099511627776, 3\), too large to read")
+
+
+_CORRUPT_VLEN = """
+import sys
+from pathlib import Path
+from tasks.raw_format import RawEpisodeError, read_raw_episode
+path, data = Path(sys.argv[1]), Path(sys.argv[2]).read_bytes()
+for at in map(int, sys.argv[3:]):
+    bad = bytearray(data)
+    bad[at + 1] = 0x0E  # the variable-length kind: 0 sequence, 1 string, 14 reserved
+    path.write_bytes(bytes(bad))
+    try:
+        read_raw_episode(path)
+        print(at, "read")
+    except RawEpisodeError as exc:
+        print(at, exc.problems[0])
+"""
+
+
+def test_corrupt_variable_length_datatype_is_an_error_not_a_segfault(tmp_path: Path):
+    # libhdf5 1.14 segfaults reading a variable-length type whose kind is reserved; the reader checks first.
+    # In a child process, so that a regression fails this test instead of killing the test run.
+    ep = _with_encoding(make_episode(seconds=0.5, image=4), "png", "rgb")
+    src = _written(tmp_path, ep)
+    data = src.read_bytes()
+    # on-disk datatype messages: vlen (class 9, version 1) UTF-8 string, and vlen sequence, 16 bytes per element
+    found = [i for m in (b"\x19\x01\x01\x00\x10\x00\x00\x00", b"\x19\x00\x00\x00\x10\x00\x00\x00")
+             for i in range(len(data)) if data.startswith(m, i)]  # fmt: skip
+    assert len(found) >= 10  # root attrs, /metadata, every text stream attr, the png blobs
+    target = tmp_path / "t" / "ep-0001.h5"
+    target.parent.mkdir()
+    run = subprocess.run(
+        [sys.executable, "-c", _CORRUPT_VLEN, str(target), str(src), *map(str, found)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = run.stdout.splitlines()
+    assert len(lines) == len(found)
+    assert all(line.endswith("has a corrupt datatype; re-copy it from the rig") for line in lines), lines
