@@ -20,7 +20,7 @@ from flows.presentation import card_summary
 from flows.progress import EpisodeProgress, publish_outcomes
 from flows.publish import clean_leftovers
 from tasks.build_lock import BuildLock
-from tasks.config import RunnerConfig
+from tasks.config import RunnerConfig, load_pipeline_config
 from tasks.disk_space import DiskFullError, disk_full
 from tasks.vocab import Check
 
@@ -119,10 +119,10 @@ def episodes_flow(
 
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
 def build_dataset(
-    raw_root: str,
-    calib_root: str,
-    out_root: str,
-    config_path: str,
+    raw_root: str | None = None,
+    calib_root: str | None = None,
+    out_root: str | None = None,
+    config_path: str = "conf/pipeline.yaml",
     dataset: str | None = None,
     version: str | None = None,
     progress_bars: bool = False,
@@ -131,10 +131,14 @@ def build_dataset(
     """Build the dataset from raw: every parameter of the build is a flow parameter.
 
     One build at a time per output root (``lock_wait_s``: how long a second one waits for the
-    first before refusing); what a killed build left half-done is cleared first.
+    first before refusing); what a killed build left half-done is cleared first. Roots not given
+    are ``paths`` of the config (relative to the working directory), as the nightly deployment
+    in ``prefect.yaml`` runs it.
     """
     started = time.perf_counter()
     log = get_run_logger()
+    paths = load_pipeline_config(Path(config_path)).paths
+    raw_root, calib_root, out_root = raw_root or paths.raw, calib_root or paths.calib, out_root or paths.out
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
     with BuildLock(ctx.out_root, wait_s=lock_wait_s):
         for p in clean_leftovers(ctx.out_root):
