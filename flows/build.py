@@ -13,8 +13,10 @@ from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
+from prefect.utilities.annotations import quote
 
 from flows import dataset_stages, episode_stages
+from flows.cache import CacheMiss, lookup_only
 from flows.context import BuildContext, load_context
 from flows.presentation import card_summary
 from flows.progress import EpisodeProgress, publish_outcomes
@@ -37,6 +39,8 @@ def _guarded(stage: str, rec: Record, ctx: BuildContext, memo: episode_stages.Me
     fn = getattr(episode_stages, stage)  # looked up at call time (tests substitute a stage)
     try:
         return fn(rec, ctx, memo)
+    except CacheMiss:
+        raise
     except Exception as exc:  # noqa: BLE001 - one bad episode never stops the build
         full = disk_full(exc, ctx.out_root)
         if full is not None:  # not this episode's fault: stop the build rather than publish without it
@@ -53,6 +57,19 @@ def run_episode(rec: Record, ctx: BuildContext) -> Record:
     for stage in episode_stages.STAGES:
         rec = _guarded(stage, rec, ctx, memo)
     return {**rec, "worker": {"host": socket.gethostname(), "pid": os.getpid()}}  # where it ran (scale-out)
+
+
+def from_cache(rec: Record, ctx: BuildContext) -> Record | None:
+    """The episode's final record if every stage it reaches is cached (looked up here, nothing computed), else None.
+
+    A nightly rebuild sends only the episodes with work to do to the task runner: the others cost a
+    few cache lookups in the flow's own process instead of a task run and a worker each.
+    """
+    with lookup_only():
+        try:
+            return run_episode(rec, ctx)
+        except CacheMiss:
+            return None
 
 
 _TASK_OPTS = {"cache_policy": NO_CACHE, "persist_result": False}
@@ -74,8 +91,8 @@ def assemble_task(
     )
 
 
-def _batches(records: list[Record], size: int) -> list[list[Record]]:
-    return [records[i : i + size] for i in range(0, len(records), size)]
+def _batches(items: list[Any], size: int) -> list[list[Any]]:
+    return [items[i : i + size] for i in range(0, len(items), size)]
 
 
 def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
@@ -97,15 +114,17 @@ def episodes_flow(
     calib_root: str,
     out_root: str,
     config_path: str,
-    batches: list[list[Record]],
+    files: list[list[str]],
     progress_bars: bool = False,
-) -> list[Record]:
+) -> quote[list[Record]]:
     """The per-episode fan-out, on the task runner ``conf/pipeline.yaml`` names (set by :func:`build_dataset`).
 
     A subflow, so that its runner's workers (processes, or a Dask cluster's) serve only this phase
-    and are gone before the dataset stages start theirs.
+    and are gone before the dataset stages start theirs. ``files``: the raw files (relative to the
+    raw root) of each task run's batch; its parameters stay small, as Prefect sends them to its API.
     """
     ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
+    batches = [[episode_stages.new_record(ctx.raw_root, ctx.raw_root / f) for f in b] for b in files]
     futures = episodes_task.map(batches, ctx=unmapped(ctx)) if batches else []
     batch_of = {f.task_run_id: (i, b) for i, (f, b) in enumerate(zip(futures, batches, strict=True))}
     settled: dict[int, list[Record]] = {}
@@ -114,7 +133,8 @@ def episodes_flow(
             i, batch = batch_of[f.task_run_id]
             settled[i] = _settle(f, batch)
             progress.finished(settled[i])
-    return [r for i in range(len(batches)) for r in settled[i]]
+    # quoted: Prefect would walk every record (thousands of small dicts) looking for futures
+    return quote([r for i in range(len(batches)) for r in settled[i]])
 
 
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
@@ -143,17 +163,26 @@ def build_dataset(
     with BuildLock(ctx.out_root, wait_s=lock_wait_s):
         for p in clean_leftovers(ctx.out_root):
             log.warning("removed %s, left half-done by an interrupted build", p)
-        records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
-        runner = ctx.cfg.runner
-        batches = _batches(records, runner.episodes_per_task)
-        fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
-        log.info("%d raw episodes, %d per task on %s", len(records), runner.episodes_per_task, runner.kind)
         t_fan = time.perf_counter()
-        settled = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
+        records = [episode_stages.new_record(ctx.raw_root, p) for p in discover(ctx.raw_root)]
+        done = {r["file"]: r for r in (from_cache(rec, ctx) for rec in records) if r is not None}
+        todo = [r["file"] for r in records if r["file"] not in done]
+        runner = ctx.cfg.runner
+        per_task = runner.batch_size(len(todo))
+        batches = _batches(todo, per_task)
+        log.info("%d raw episodes, %d from cache; %d to %s, %d per task", len(records), len(done), len(todo),
+                 runner.kind, per_task)  # fmt: skip
+        if batches:
+            fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
+            ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
+            done.update((r["file"], r) for r in (ran.unquote() if isinstance(ran, quote) else ran))
+        settled = [done[r["file"]] for r in records]
         t_fan = time.perf_counter() - t_fan
         name = dataset or ctx.cfg.export.dataset
         try:
-            report = assemble_task(settled, ctx, name, version or ctx.cfg.export.version, version is not None, started)
+            report = assemble_task(
+                quote(settled), ctx, name, version or ctx.cfg.export.version, version is not None, started
+            )
         except OSError as exc:
             full = disk_full(exc, ctx.out_root)
             if full is None:

@@ -9,6 +9,7 @@ Deleting ``cache/`` costs only time.
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
 import os
@@ -117,6 +118,23 @@ class StageCache:
         write_json_atomic(build_dir / RECORD, record)
 
 
+class CacheMiss(Exception):
+    """Raised by :func:`run_cached` instead of computing while :func:`lookup_only` is in effect."""
+
+
+_LOOKUP_ONLY: contextvars.ContextVar[bool] = contextvars.ContextVar("databuild_lookup_only", default=False)
+
+
+@contextmanager
+def lookup_only() -> Iterator[None]:
+    """Within the block, a stage whose result is not cached raises :class:`CacheMiss` rather than computing."""
+    token = _LOOKUP_ONLY.set(True)
+    try:
+        yield
+    finally:
+        _LOOKUP_ONLY.reset(token)
+
+
 def run_cached(
     cache: StageCache, stage: str, key: str, compute: Callable[[Path], tuple[dict[str, str], dict[str, Any]]]
 ) -> tuple[dict[str, Any], bool]:
@@ -128,6 +146,8 @@ def run_cached(
     hit = cache.lookup(stage, key)
     if hit is not None:
         return hit, True
+    if _LOOKUP_ONLY.get():
+        raise CacheMiss(stage)
     ensure_space(cache.root, cache.min_free_bytes, f"stage {stage}'s outputs in {cache.dir(stage, key)}")
     with cache.build(stage, key) as d:
         outputs, info = compute(d)

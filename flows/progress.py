@@ -7,6 +7,7 @@ processed, a table of episode outcomes and a markdown summary when the build end
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,6 +19,7 @@ from prefect.artifacts import (
 )
 
 Record = dict[str, Any]
+ARTIFACT_EVERY_S = 2.0
 ARTIFACT_PREFIX = "databuild"
 
 
@@ -27,10 +29,15 @@ def _key(name: str) -> str:
 
 
 class EpisodeProgress:
-    """Counts episodes through the per-episode stages; drives the terminal bars and the Prefect artifact."""
+    """Counts episodes through the per-episode stages; drives the terminal bars and the Prefect artifact.
+
+    The artifact is updated at most every ``ARTIFACT_EVERY_S`` seconds, and at the end: one API
+    round trip per batch cost a cached rebuild ~25 ms per episode.
+    """
 
     def __init__(self, stages: Sequence[str], total: int, *, terminal: bool) -> None:
         self.stages, self.total, self.done = tuple(stages), total, 0
+        self._sent = time.monotonic()
         self.counts = {s: {"computed": 0, "cached": 0} for s in self.stages}
         self._artifact = create_progress_artifact(
             progress=0.0, key=_key("episodes"), description=f"episodes through every per-episode stage, of {total}"
@@ -70,7 +77,10 @@ class EpisodeProgress:
             for s in self.stages:  # an episode rejected earlier never reaches the later stages: nothing left to do
                 c = self.counts[s]
                 self._bars.update(self._ids[s], advance=len(records), computed=c["computed"], cached=c["cached"])
-        update_progress_artifact(self._artifact, 100.0 * self.done / max(self.total, 1))
+        now = time.monotonic()
+        if self.done >= self.total or now - self._sent >= ARTIFACT_EVERY_S:  # each update is an API call
+            update_progress_artifact(self._artifact, 100.0 * self.done / max(self.total, 1))
+            self._sent = now
 
 
 def publish_outcomes(report: Record, card_summary: str | None) -> None:

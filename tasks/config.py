@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -185,9 +186,17 @@ class RunnerConfig(_Strict):
         description="dask: the scheduler's address (tcp://host:8786); null starts a LocalCluster on this machine",
     )
     max_workers: int = Field(2, ge=1, description="task runs at once (threads or processes); also export workers")
-    episodes_per_task: int = Field(
-        1, ge=1, description="episodes one task run carries through every per-episode stage (batches for Dask)"
+    episodes_per_task: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
+        "auto",
+        description="episodes one task run carries through every per-episode stage; auto: about four task "
+        "runs per worker (each task run costs Prefect 5-100 ms, Dask ~0.1 s; four per worker balance the load)",
     )
+
+    def batch_size(self, episodes: int) -> int:
+        """Episodes per task run for a build of ``episodes``."""
+        if self.episodes_per_task == "auto":
+            return max(1, math.ceil(episodes / (4 * self.max_workers)))
+        return self.episodes_per_task
     min_free_mb: int = Field(
         1024,
         ge=0,
