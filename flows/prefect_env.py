@@ -13,6 +13,7 @@ QUIET_OFFLINE = {
     "PREFECT_LOGGING_TO_API_ENABLED": "false",
     "PREFECT_RESULTS_PERSIST_BY_DEFAULT": "false",
     "PREFECT_SERVER_ALLOW_EPHEMERAL_MODE": "true",
+    "DASK_LOGGING__DISTRIBUTED": "warning",  # a LocalCluster logs every worker's start and stop at INFO
     "TF_CPP_MIN_LOG_LEVEL": "2",
     "TF_ENABLE_ONEDNN_OPTS": "0",
 }
