@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 import pytest
 
 _PREFECT_HOME = Path(tempfile.mkdtemp(prefix="databuild-prefect-home-"))
+atexit.register(shutil.rmtree, _PREFECT_HOME, True)  # the suite leaves nothing in /tmp
 os.environ["PREFECT_HOME"] = str(_PREFECT_HOME)
 os.environ.pop("PREFECT_API_URL", None)
 from flows.prefect_env import configure  # noqa: E402
@@ -28,6 +31,7 @@ def _test_pipeline() -> Path:
     cfg = yaml.safe_load(DEFAULT_PIPELINE.read_text())
     cfg["runner"] = {**cfg["runner"], "kind": "threads", "isolate": False}
     path = Path(tempfile.mkdtemp(prefix="databuild-test-conf-")) / "pipeline.yaml"
+    atexit.register(shutil.rmtree, path.parent, True)
     path.write_text(yaml.safe_dump(cfg))
     return path
 
