@@ -7,8 +7,8 @@ Prints, from one run (the shipped conf/pipeline.yaml: Prefect's process pool, is
   no-change rebuild of one episode) (target: at most 2% of the cold build);
 - a calibration fix touching 10% of the episodes at 4x (one rig's revision valid from a time only
   the last tenth of the episodes were recorded after) (target: at most 15% of the cold build);
-- the per-episode fan-out on a Dask LocalCluster of 1 and of 2 workers, 8 episodes per Dask task
-  (target: 2 workers at least 1.8x one).
+- the per-episode fan-out on a Dask LocalCluster of 1 and of 2 workers, 8 episodes per Dask task,
+  started by the build and already running with warm workers (target: 2 workers at least 1.8x one).
 Never asserts: the figures go into README.md by hand.
 
 Run: .venv/bin/python bench/bench_operations.py [--demo 16] [--image-size 96]
@@ -113,10 +113,22 @@ def main() -> None:
         rows["calibration fix"] = time.perf_counter() - t0
         aligned = rep["stages"]["align"]["computed"]
         fan: dict[int, float] = {}
-        for workers in (1, 2):
+        warm: dict[int, float] = {}
+        four = _subset(sim, work / "raw-4", 4)
+        for workers in (1, 2):  # a LocalCluster the build starts (and stops) itself
             conf = _conf(work, f"dask-{workers}", kind="dask", max_workers=workers, episodes_per_task=8)
             rep = run_build(raw, calib, work / f"out-dask-{workers}", conf)
             fan[workers] = rep["timing"]["episodes_s"]
+        for workers in (1, 2):  # a running cluster at an address, its workers warm (imports done), as in production
+            from distributed import LocalCluster
+
+            with LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster:
+                addr = cluster.scheduler_address
+                run_build(four, calib, work / f"warm-{workers}", _conf(work, f"w1-{workers}", kind="dask",
+                          address=addr, max_workers=workers, episodes_per_task=1))  # fmt: skip
+                conf = _conf(work, f"w-{workers}", kind="dask", address=addr, max_workers=workers, episodes_per_task=8)
+                rep = run_build(raw, calib, work / f"out-warm-{workers}", conf)
+                warm[workers] = rep["timing"]["episodes_s"]
     kind = yaml.safe_load(DEFAULT_PIPELINE.read_text())["runner"]["kind"]
     print(f"{args.demo} episodes = 1x, {args.image_size} px, conf/pipeline.yaml (runner {kind})")
     print(f"Prefect fixed start-up (no-change rebuild of 1 episode)  {fixed:7.1f} s")
@@ -135,8 +147,12 @@ def main() -> None:
         f"= {rows['calibration fix'] / cold:5.1%} of the cold build (target <= 15%)"
     )
     print(
-        f"Dask LocalCluster, {sizes[-1]} episodes, 8 per task: per-episode fan-out 1 worker {fan[1]:6.1f} s, "
-        f"2 workers {fan[2]:6.1f} s = {fan[1] / fan[2]:4.2f}x (target >= 1.8x)"
+        f"Dask LocalCluster started by the build, {sizes[-1]} episodes, 8 per task: per-episode fan-out "
+        f"1 worker {fan[1]:6.1f} s, 2 workers {fan[2]:6.1f} s = {fan[1] / fan[2]:4.2f}x (target >= 1.8x)"
+    )
+    print(
+        f"Dask cluster already running (workers warm), {sizes[-1]} episodes, 8 per task: per-episode fan-out "
+        f"1 worker {warm[1]:6.1f} s, 2 workers {warm[2]:6.1f} s = {warm[1] / warm[2]:4.2f}x (target >= 1.8x)"
     )
     shutil.rmtree(work, ignore_errors=True)
 
