@@ -284,6 +284,9 @@ def test_failing_target_fails_the_build_and_publishes_nothing(world: dict, tmp_p
     with pytest.raises(VerifyError, match=r"narrow_gripper \(rlds\): .*'action\[6\]'"):
         run_build(world["raw"], world["root"] / "all" / "calib", out, conf / "pipeline.yaml")
     assert ((published / "LATEST").read_text(), sorted(p.name for p in (published / "0.1.0").iterdir())) == before
-    failed = json.loads((published / "0.1.0.failed-report.json").read_text())
+    (failed_report,) = published.glob("*.failed-report.json")  # named for the version it would have been
+    failed = json.loads(failed_report.read_text())
+    assert failed_report.name == f"{failed['version']}.failed-report.json"
+    assert not (published / failed["version"]).exists()
     assert not failed["verify"]["passed"]
     assert [t["passed"] for t in failed["verify"]["targets"] if t["target"] == "rt2"] == [True, True]
