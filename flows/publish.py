@@ -44,14 +44,6 @@ def semver(version: str) -> tuple[int, int, int] | None:
     return (int(m[1]), int(m[2]), int(m[3])) if m else None
 
 
-def published_versions(root: Path) -> list[str]:
-    """The published versions under ``export/<dataset>/``, oldest first."""
-    if not root.is_dir():
-        return []
-    found = [p.name for p in root.iterdir() if p.is_dir() and semver(p.name) and (p / MANIFEST).is_file()]
-    return sorted(found, key=lambda v: semver(v) or (0, 0, 0))
-
-
 def latest_version(root: Path) -> str | None:
     """The version ``LATEST`` names, if it is there."""
     try:
