@@ -9,6 +9,7 @@ the train episodes' cached partials, so a rebuild that adds episodes rescans not
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -28,6 +29,7 @@ from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
 from tasks.vocab import ModalityKind, Split, Stage
 
 PARTIALS = "stats_partials.json"
+RLDS_RECORD = "episode.tfrecord"  # one serialized RLDS episode (a one-record TFRecord file)
 VERIFY_VERSION = 1
 #: Statistics key of each non-modality array the export writes (RLDS step names).
 ARRAY_KEYS = {"state": "state", "actions": "action", "action_joint": "action_joint"}
@@ -198,47 +200,96 @@ def _steps(doc: dict[str, Any]) -> int:
     return int(doc["partials"]["action"]["count"][0])
 
 
-def _write_rlds(staging: Path, data_dir: Path, spec: Any, workers: int, export: dict[str, Any]) -> Path:
+def _rlds_jobs(staging: Path, ctx: BuildContext, spec: Any, hdf5_keys: list[str]) -> list[dict[str, Any]]:
+    """One job per exported episode: its HDF5 file and the cache key of its serialized RLDS example.
+
+    The example depends on the episode's export (its ``export_hdf5`` key), the spec's modalities and
+    sizes (not the dataset's name or version: those are only in file names) and the zlib levels.
+    """
+    shape = {k: v for k, v in dataclasses.asdict(spec).items() if k not in ("name", "version")}
+    settings = ctx.cfg.slice("export.png_compression", "export.depth_zlib_level")
+    jobs = []
+    for entry in sorted(hdf5_keys):
+        split, eid, hdf5_key = entry.split("/")
+        inputs = {"export_hdf5": hdf5_key, "spec": shape}
+        key = stage_key(Stage.EXPORT_RLDS_EPISODE.value, RLDS_STAGE_VERSION, settings, inputs)
+        path = str(staging / "hdf5" / split / f"{eid}.h5")
+        jobs.append({"split": split, "episode_id": eid, "path": path, "key": key})
+    return jobs
+
+
+def _write_rlds(
+    jobs: list[dict[str, Any]], cache_root: Path, data_dir: Path, spec: Any, workers: int, export: dict[str, Any]
+) -> tuple[Path, int]:
+    """Serialize the episodes not yet cached (one cache entry each), then assemble every split's shards.
+
+    Returns:
+        The dataset directory and how many episodes were serialized (the rest came from cache).
+    """
     from tasks.rlds import builder  # tensorflow loads only here, in the writer's process
 
-    return builder.write_rlds(
-        staging,
-        data_dir,
+    cache = StageCache(cache_root)
+    stage = Stage.EXPORT_RLDS_EPISODE.value
+    misses = {j["path"]: j for j in jobs if cache.lookup(stage, j["key"]) is None}
+    encoded = builder.serialize_episodes(
+        [Path(p) for p in misses],
         spec,
         workers=workers,
         png_level=export["png_compression"],
         zlib_level=export["depth_zlib_level"],
     )
+    done = 0
+    for path, eid, data in encoded:
+        job = misses[str(path)]
+        if eid != job["episode_id"]:
+            raise ValueError(f"{path}: holds episode {eid!r}, expected {job['episode_id']!r}")
+
+        def compute(d: Path, data: bytes = data) -> tuple[dict[str, str], dict[str, Any]]:
+            builder.write_record_file(d / RLDS_RECORD, data)
+            return {"record": RLDS_RECORD}, {"bytes": len(data)}
+
+        _, cached = run_cached(cache, stage, job["key"], compute)
+        done += not cached
+    crash_point("rlds")  # the episodes' records committed, the dataset not yet assembled
+    records: dict[str, dict[str, Path]] = {}
+    for j in jobs:
+        records.setdefault(j["split"], {})[j["episode_id"]] = cache.dir(stage, j["key"]) / RLDS_RECORD
+    return builder.assemble(data_dir, spec, records, shard_mb=export["rlds_shard_mb"]), done
 
 
 def export_rlds(
     staging: Path, ctx: BuildContext, dataset: str, version: str, hdf5_keys: list[str], shapes: dict[str, Any]
 ) -> dict[str, Any]:
-    """RLDS (TFDS) from the staged HDF5 export, features from the modality spec, cached on the episodes' keys.
+    """RLDS (TFDS) from the staged HDF5 export, features from the modality spec, cached per episode and whole.
 
-    Lands at ``rlds/<dataset>/<version>/`` in the export (the ``data_dir/<name>/<version>`` shape
+    Each episode's serialized example is a cache entry (``export_rlds_episode``) keyed on its
+    export, so a rebuild encodes only the episodes that changed; the dataset (shards assembled from
+    those records, TFDS's metadata) is cached on all of them, the name and the version. It lands at
+    ``rlds/<dataset>/<version>/`` in the export (the ``data_dir/<name>/<version>`` shape
     ``tfds.builder(name, data_dir=...)`` and Octo's loaders expect). Episodes are read and
     PNG-encoded on ``runner.max_workers`` processes. With no exported episode nothing is written.
+
+    Returns:
+        ``computed``/``cached`` (the dataset), ``episodes_encoded``/``episodes_reused``, seconds, key.
     """
+    from tasks.rlds.spec import spec_from_modalities
+
     t0 = time.perf_counter()
     if not hdf5_keys:
         return {"computed": 0, "cached": 0, "seconds": 0.0, "key": None}
-    inputs = {"episodes": sorted(hdf5_keys), "dataset": dataset, "version": version, "spec": ctx.spec_sha256}
-    key = stage_key(
-        Stage.EXPORT_RLDS.value,
-        RLDS_STAGE_VERSION,
-        ctx.cfg.slice("export.png_compression", "export.depth_zlib_level"),
-        inputs,
-    )
+    spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
+    jobs = _rlds_jobs(staging, ctx, spec, hdf5_keys)
+    inputs = {"episodes": [f"{j['split']}/{j['episode_id']}/{j['key']}" for j in jobs], "dataset": dataset,
+              "version": version, "spec": ctx.spec_sha256}  # fmt: skip
+    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, ctx.cfg.slice("export.rlds_shard_mb"), inputs)
+    encoded = 0
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        from tasks.rlds.spec import spec_from_modalities
-
-        spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
+        nonlocal encoded
         # isolated: in a process of its own, so tensorflow (~600 MB) never loads into the build process
-        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level"})
-        args = (staging, d, spec, ctx.cfg.runner.max_workers, export)
-        out = in_subprocess(_write_rlds, *args) if ctx.cfg.runner.isolate else _write_rlds(*args)
+        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level", "rlds_shard_mb"})
+        args = (jobs, ctx.cache.root, d, spec, ctx.cfg.runner.max_workers, export)
+        out, encoded = in_subprocess(_write_rlds, *args) if ctx.cfg.runner.isolate else _write_rlds(*args)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
 
@@ -249,6 +300,8 @@ def export_rlds(
     return {
         "computed": 0 if cached else 1,
         "cached": 1 if cached else 0,
+        "episodes_encoded": encoded,
+        "episodes_reused": len(jobs) - encoded,
         "seconds": round(time.perf_counter() - t0, 4),
         "key": key,
     }

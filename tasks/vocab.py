@@ -127,6 +127,7 @@ class Stage(str, Enum):
     SPLITS = "splits"
     EXPORT_HDF5 = "export_hdf5"
     STATS = "stats"
+    EXPORT_RLDS_EPISODE = "export_rlds_episode"
     EXPORT_RLDS = "export_rlds"
     EXPORT_LAYOUTS = "export_layouts"
     VERIFY = "verify"

@@ -1,10 +1,10 @@
 """kill -9 at three moments of a nightly build: the published export survives, the rerun equals an uninterrupted build.
 
 Each killed build is a real ``databuild build`` process in a session of its own, killed with its
-workers and its Prefect server by SIGKILL to the whole process group: during alignment and
-during the statistics by the build itself at a crash point (``DATABUILD_CRASH_AT``, between a
-stage's writes and their commit), during RLDS writing from outside, the moment TFDS's first
-TFRecord shard appears.
+workers and its Prefect server by SIGKILL to the whole process group, by the build itself at a
+crash point (``DATABUILD_CRASH_AT``): during alignment (between the stage's writes and their
+commit), during RLDS writing (the new episodes' records committed, the shards not yet assembled:
+the rerun must reuse them) and during the statistics (one of the three files written).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -82,37 +81,23 @@ def _cli_build(nights: dict, out: Path, env: dict[str, str]) -> subprocess.Popen
     )
 
 
-def _kill_when(proc: subprocess.Popen, out: Path, pattern: str, timeout: float = 300) -> None:
-    deadline = time.monotonic() + timeout
-    while proc.poll() is None and time.monotonic() < deadline:
-        if next(out.glob(pattern), None) is not None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            break
-        time.sleep(0.01)
-    proc.wait(timeout=60)
-
-
 @pytest.mark.parametrize(
     ("moment", "crash_at", "seen"),
     [
         ("alignment", "stage:align", "cache/align/*/.build-*"),
-        ("RLDS writing", None, "cache/export_rlds/*/.build-*/**/*.tfrecord*"),
+        ("RLDS writing", "rlds", "cache/export_rlds/*/.build-*"),
         ("statistics", "stats", "export/*/.staging-*/stats.json"),
     ],
 )
 def test_kill_9_leaves_the_export_and_the_rerun_equals_an_uninterrupted_build(
-    nights: dict, tmp_path: Path, moment: str, crash_at: str | None, seen: str
+    nights: dict, tmp_path: Path, moment: str, crash_at: str, seen: str
 ):
     out = tmp_path / "out"
     shutil.copytree(nights["after1"], out)
     v1 = out / "export" / DATASET / "0.1.0"
     before = _version_files(v1)
-    if crash_at:
-        proc = _cli_build(nights, out, {"DATABUILD_CRASH_AT": crash_at})
-        proc.wait(timeout=600)
-    else:
-        proc = _cli_build(nights, out, {})
-        _kill_when(proc, out, seen)
+    proc = _cli_build(nights, out, {"DATABUILD_CRASH_AT": crash_at})
+    proc.wait(timeout=600)
     log = proc.stdout.read().decode(errors="replace")
     assert proc.returncode == -signal.SIGKILL, f"the build was not killed during {moment}:\n{log[-3000:]}"
     assert next(out.glob(seen), None) is not None, f"killed, but not during {moment}"

@@ -23,9 +23,19 @@ import tensorflow_datasets as tfds  # noqa: E402
 from tensorflow_datasets.core.utils import gcs_utils  # noqa: E402
 
 from tasks.resize import resize_depth  # noqa: E402
-from tasks.rlds.builder import features_dict, read_back, write_rlds  # noqa: E402
+from tasks.rlds.builder import (  # noqa: E402
+    assemble,
+    episode_order,
+    features_dict,
+    make_builder,
+    read_back,
+    serialize_episodes,
+    shard_ranges,
+    write_record_file,
+    write_rlds,
+)
 from tasks.rlds.episode import read_episode  # noqa: E402
-from tasks.rlds.spec import RldsSpec, spec_from_export  # noqa: E402
+from tasks.rlds.spec import RldsSpec, episode_files, spec_from_export  # noqa: E402
 
 MODALITIES = (
     "rgb_primary",
@@ -394,20 +404,84 @@ def test_null_metadata_and_mismatched_spec(export, tmp_path):
         read_episode(path, other)
 
 
-def test_parallel_png_encoding_reads_back_identical(export, native, tmp_path):
-    """Two worker processes encoding PNGs (cv2), and TFDS spilling every example to disk (a 0 MB shuffle
-    buffer: what bounds the writer's memory on a large dataset), give the same dataset as the defaults."""
+def _same_episodes(a: dict[str, dict[str, Any]], b: dict[str, dict[str, Any]]) -> None:
+    assert sorted(a) == sorted(b)
+    for eid, ep in a.items():
+        assert ep["meta"].keys() == b[eid]["meta"].keys()
+        for key, value in ep["meta"].items():
+            assert value == b[eid]["meta"][key], (eid, key)
+        for x, y in zip(ep["steps"], b[eid]["steps"], strict=True):
+            for key in ("rgb_primary", "rgb_wrist", "depth_primary", "state", "modality_mask", *VECTOR_DIMS):
+                np.testing.assert_array_equal(x["observation"][key], y["observation"][key])
+            for key in set(x) - {"observation"}:
+                np.testing.assert_array_equal(x[key], y[key])
+
+
+def test_assembled_dataset_equals_what_tfds_own_writer_prepares(export, native, tmp_path):
+    """The same builder through TFDS's ``download_and_prepare`` (its writer, shuffling and sharding; TFDS
+    PNG-encoding in this process) reads back exactly what the assembled one-record files do (two worker
+    processes PNG-encoding with cv2), with the same features and split sizes."""
     root, _ = export
-    spec = replace(native["spec"], name="databuild_parallel")
-    ds_dir = write_rlds(root, tmp_path, spec, workers=2, png_level=3, buffer_mb=0)
+    spec = replace(native["spec"], name="databuild_tfds_own")
+    builder = make_builder(spec, root, tmp_path / "own")
+    config = tfds.download.DownloadConfig(try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP)
+    with _no_network() as attempts:
+        builder.download_and_prepare(download_dir=tmp_path / "downloads", download_config=config)
+    assert attempts == []
+    own = Path(builder.data_dir)
+    ours = write_rlds(root, tmp_path / "ours", spec, workers=2, png_level=3)
     for split in ("train", "val"):
-        serial, parallel = _episodes(native["ds_dir"], split), _episodes(ds_dir, split)
-        assert sorted(serial) == sorted(parallel)
-        for eid, ep in serial.items():
-            for a, b in zip(ep["steps"], parallel[eid]["steps"], strict=True):
-                for key in ("rgb_primary", "rgb_wrist", "depth_primary", "state", "modality_mask"):
-                    np.testing.assert_array_equal(a["observation"][key], b["observation"][key])
-                np.testing.assert_array_equal(a["action"], b["action"])
+        _same_episodes(_episodes(own, split), _episodes(ours, split))
+        _same_episodes(_episodes(native["ds_dir"], split), _episodes(ours, split))
+    info_own, info_ours = (tfds.builder_from_directory(str(d)).info for d in (own, ours))
+    assert json.loads((own / "features.json").read_text()) == json.loads((ours / "features.json").read_text())
+    assert {s: i.num_examples for s, i in info_own.splits.items()} == {"train": 3, "val": 1}
+    assert {s: i.num_examples for s, i in info_ours.splits.items()} == {"train": 3, "val": 1}
+    assert info_ours.metadata == info_own.metadata and info_ours.description == info_own.description
+
+
+def test_shard_ranges():
+    assert shard_ranges([5, 5, 5, 5, 5], 10) == [(0, 2), (2, 4), (4, 5)]
+    assert shard_ranges([30, 5, 5], 10) == [(0, 1), (1, 3)]  # a record larger than a shard: a shard of its own
+    assert shard_ranges([1, 1, 1], 1 << 20) == [(0, 3)]
+    assert shard_ranges([1] * 7, 1, num_shards=3) == [(0, 2), (2, 5), (5, 7)]
+
+
+def test_assembly_packs_shards_by_size_links_lone_records_and_is_atomic(export, built, tmp_path):
+    """Records packed in hash-of-id order into shards of ``shard_mb``; a shard of one record is that
+    record's file (a hard link, no copy); an existing version is kept unless overwritten, and no
+    temporary is left behind."""
+    root, _ = export
+    spec = replace(built["spec"], name="databuild_assembled")
+    records: dict[str, dict[str, Path]] = {}
+    for split, paths in episode_files(root).items():
+        for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
+            write_record_file(tmp_path / f"{eid}.tfrecord", data)
+            records.setdefault(split, {})[eid] = tmp_path / f"{eid}.tfrecord"
+    sizes = {eid: p.stat().st_size for r in records.values() for eid, p in r.items()}
+    order = sorted(records["train"], key=episode_order)
+    # a shard size that holds the first two records in hash order but not the third
+    shard_mb_bytes = sizes[order[0]] + sizes[order[1]]
+    data_dir = tmp_path / "tfds"
+    ds_dir = assemble(data_dir, spec, records, shard_mb=1)
+    assert sorted(p.name for p in ds_dir.glob("*.tfrecord-*")) == [
+        "databuild_assembled-train.tfrecord-00000-of-00001",
+        "databuild_assembled-val.tfrecord-00000-of-00001",
+    ]  # every record is under 1 MiB: one shard each
+    train = ds_dir / "databuild_assembled-train.tfrecord-00000-of-00001"
+    assert train.read_bytes() == b"".join(records["train"][e].read_bytes() for e in order)
+    val = ds_dir / "databuild_assembled-val.tfrecord-00000-of-00001"
+    assert os.path.samefile(val, records["val"]["ep_val_0"])  # a lone record is linked, not copied
+    assert set(_episodes(ds_dir, "train")) == set(order)
+    before = train.stat().st_mtime_ns
+    assert assemble(data_dir, spec, records) == ds_dir and train.stat().st_mtime_ns == before  # kept
+    assert assemble(data_dir, spec, records, shard_mb=(shard_mb_bytes + 1) / (1 << 20), overwrite=True) == ds_dir
+    info = tfds.builder_from_directory(str(ds_dir)).info
+    assert info.splits["train"].shard_lengths == [2, 1] and info.splits["val"].shard_lengths == [1]
+    assert list(_episodes(ds_dir, "train")) == order  # read in shard order: the hash order
+    assert sorted(p.name for p in (data_dir / "databuild_assembled").iterdir()) == ["1.0.0"]
+    with pytest.raises(FileNotFoundError, match="no episode records"):
+        assemble(data_dir, spec, {"train": {}})
 
 
 def test_features_generated_from_the_modality_spec():

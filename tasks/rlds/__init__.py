@@ -7,6 +7,6 @@ holds only what a build needs without it, so a cached rebuild never pays for the
 from __future__ import annotations
 
 #: Bumped when what the RLDS export writes changes (its cache key includes it).
-STAGE_VERSION = 2  # 2: depth as a ZLIB tensor, metadata.json with the mask's names
+STAGE_VERSION = 3  # 2: depth as a ZLIB tensor, metadata.json with the mask's names; 3: per-episode records
 
 __all__ = ["STAGE_VERSION"]

@@ -6,6 +6,14 @@ reward, discount) and an ``episode_metadata`` dict, the layout the Octo and Open
 read. The prepared dataset lands at ``<data_dir>/<name>/<version>/``, the directory
 ``tfds.builder(name, data_dir=data_dir)`` and ``tfds.builder_from_directory`` expect.
 
+The dataset is written the way TFDS documents for records made outside its own writer: every
+episode is encoded by TFDS's feature connectors and serializer (:class:`EpisodeSerializer`)
+into a one-record TFRecord file, shards are those files concatenated, and the builder's own
+``DatasetInfo`` (features, description, metadata, split infos) is written beside them
+(:func:`assemble`). The build caches the one-record files per episode, so a rebuild after a
+calibration fix encodes only the episodes it changed. The builder also prepares the same
+dataset through TFDS's ``download_and_prepare`` (a test compares the two).
+
 Only TFDS API that tfds 4.9.2 already has is used (no ``optional=`` features, no
 ``nondeterministic_order``), and nothing here reaches the network: GCS lookups are disabled
 and the builder downloads nothing (``_split_generators`` reads local files only).
@@ -14,9 +22,12 @@ and the builder downloads nothing (``_split_generators`` reads local files only)
 from __future__ import annotations
 
 import contextlib
-import dataclasses
+import hashlib
+import os
+import shutil
 import tempfile
 import types
+import uuid
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -125,7 +136,7 @@ class DatabuildRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     """
 
     SPEC: RldsSpec
-    EXPORT_DIR: Path
+    EXPORT_DIR: Path | None
     WORKERS: int = 1
     PNG_LEVEL: int | None = None
     VERSION = tfds.core.Version("0.0.0")
@@ -157,6 +168,8 @@ class DatabuildRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
     def _split_generators(self, dl_manager: tfds.download.DownloadManager) -> dict[str, Any]:
         del dl_manager  # nothing to download: the export is local
+        if self.EXPORT_DIR is None:
+            raise ValueError("this builder was made without an export_dir: it has nothing to prepare")
         files = episode_files(self.EXPORT_DIR)
         if not files:
             raise FileNotFoundError(f"no episode files under {Path(self.EXPORT_DIR) / 'hdf5'}/{{train,val,test}}/")
@@ -169,7 +182,7 @@ class DatabuildRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
 def make_builder(
     spec: RldsSpec,
-    export_dir: Path | str,
+    export_dir: Path | str | None,
     data_dir: Path | str,
     *,
     release_notes: Mapping[str, str] | None = None,
@@ -180,7 +193,8 @@ def make_builder(
 
     Args:
         spec: the dataset spec (its ``name`` and ``version`` become the class's).
-        export_dir: the export root (the folder that contains ``hdf5/``).
+        export_dir: the export root (the folder that contains ``hdf5/``); None for a builder
+            whose ``info`` only is wanted (:func:`assemble`).
         data_dir: the TFDS data dir.
         release_notes: version -> note; default one note for ``spec.version``.
         workers: processes reading and PNG-encoding episodes (1: this process only).
@@ -198,7 +212,7 @@ def make_builder(
         "VERSION": tfds.core.Version(spec.version),
         "RELEASE_NOTES": dict(release_notes or {spec.version: "RLDS export of the databuild HDF5 episodes."}),
         "SPEC": spec,
-        "EXPORT_DIR": Path(export_dir),
+        "EXPORT_DIR": None if export_dir is None else Path(export_dir),
         "WORKERS": int(workers),
         "PNG_LEVEL": png_level,
     }
@@ -211,6 +225,183 @@ def make_builder(
     return cls(data_dir=str(data_dir))
 
 
+#: Target bytes of one TFRecord shard (TFDS's own writer aims at 64 MiB to 1 GiB a shard).
+DEFAULT_SHARD_MB = 256
+_TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"  # TFDS's default file names
+
+
+class EpisodeSerializer:
+    """Episodes (:func:`read_episode`'s examples) as ``tf.train.Example`` bytes of the RLDS features.
+
+    TFDS's own encoding (``FeaturesDict.encode_example``: PNG of arrays, ZLIB of depth) and its
+    example serializer, with the feature map written in key order (``deterministic=True``): the
+    same episode gives the same bytes in any process, so records can be cached and builds compared
+    by checksum (protobuf's default map order is its hash order, which differs between processes).
+    """
+
+    def __init__(self, spec: RldsSpec, zlib_level: int | None = None):
+        from tensorflow_datasets.core import example_serializer
+
+        self.features = features_dict(spec)
+        self._serializer = example_serializer.ExampleSerializer(self.features.get_serialized_info())
+        self._zlib_level = zlib_level
+
+    def __call__(self, example: Mapping[str, Any]) -> bytes:
+        """The serialized ``tf.train.Example`` of one episode."""
+        with _zlib_level(self._zlib_level):
+            encoded = self.features.encode_example(example)
+        return self._serializer.get_tf_example(encoded).SerializeToString(deterministic=True)
+
+
+def serialize_episodes(
+    paths: list[Path], spec: RldsSpec, *, workers: int = 1, png_level: int | None = None, zlib_level: int | None = None
+) -> Iterator[tuple[Path, str, bytes]]:
+    """``(path, episode_id, serialized example)`` of every export episode, in order.
+
+    Episodes are read (and with ``png_level`` PNG-encoded) on ``workers`` processes, at most two
+    per worker in memory; TFDS encodes the rest and serializes in this process.
+    """
+    encode = EpisodeSerializer(spec, zlib_level)
+    examples = bounded_map(read_episode, paths, workers=workers, args=(spec, png_level))
+    for path, (eid, example) in zip(paths, examples, strict=True):
+        yield path, eid, encode(example)
+
+
+def write_record_file(path: Path | str, serialized: bytes) -> None:
+    """One serialized example as a one-record TFRecord file, written under a temporary name and renamed.
+
+    TFRecord files are framed records back to back, so a shard is such files concatenated.
+    """
+    import tensorflow as tf
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with tf.io.TFRecordWriter(str(tmp)) as writer:
+            writer.write(serialized)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def episode_order(episode_id: str) -> str:
+    """Examples sit in their split's shards in the order of a hash of their id (TFDS shuffles by key hash)."""
+    return hashlib.sha256(episode_id.encode()).hexdigest()
+
+
+def shard_ranges(sizes: list[int], shard_bytes: int, num_shards: int | None = None) -> list[tuple[int, int]]:
+    """``(start, stop)`` ranges of the records in each shard: greedy up to ``shard_bytes``, or ``num_shards`` even."""
+    if num_shards is not None:
+        bounds = np.linspace(0, len(sizes), num_shards + 1).round().astype(int)
+        return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    out: list[tuple[int, int]] = []
+    start, total = 0, 0
+    for i, size in enumerate(sizes):
+        if i > start and total + size > shard_bytes:
+            out.append((start, i))
+            start, total = i, 0
+        total += size
+    out.append((start, len(sizes)))
+    return out
+
+
+def _write_shard(dest: Path, sources: list[Path]) -> None:
+    """One shard from one-record files: a hard link of a lone file, else their bytes concatenated."""
+    if len(sources) == 1:
+        try:
+            os.link(sources[0], dest)
+            return
+        except OSError:
+            pass
+    with open(dest, "wb") as out:
+        for src in sources:
+            with open(src, "rb") as fh:
+                shutil.copyfileobj(fh, out, 8 << 20)
+
+
+def _check_shards(counts: Mapping[str, int], num_shards: int | None) -> None:
+    if num_shards is None:
+        return
+    small = {s: n for s, n in counts.items() if n < num_shards}
+    if num_shards < 1 or small:
+        raise ValueError(f"num_shards={num_shards} needs >= that many episodes in every split; have {small}")
+
+
+def assemble(
+    data_dir: Path | str,
+    spec: RldsSpec,
+    records: Mapping[str, Mapping[str, Path]],
+    *,
+    shard_mb: float = DEFAULT_SHARD_MB,
+    num_shards: int | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """The TFDS dataset ``<data_dir>/<name>/<version>/`` from one-record files; it appears complete or not at all.
+
+    Each split's records are ordered by a hash of the episode id and packed into shards of about
+    ``shard_mb`` MiB (``<name>-<split>.tfrecord-NNNNN-of-MMMMM``, TFDS's names). ``dataset_info.json``,
+    ``features.json`` and ``metadata.json`` are TFDS's own, from the builder's ``DatasetInfo`` with
+    the split infos set. An existing dataset of the same name and version is kept unless ``overwrite``.
+
+    Args:
+        data_dir: the TFDS data dir.
+        spec: the dataset spec.
+        records: split -> episode id -> its one-record TFRecord file (:func:`write_record_file`).
+        shard_mb: target shard size in MiB.
+        num_shards: shards per split, instead of ``shard_mb`` (each split needs that many episodes).
+        overwrite: replace an existing dataset of this name and version.
+
+    Returns:
+        The dataset directory.
+
+    Raises:
+        FileNotFoundError: when no split has a record.
+        ValueError: when a split has fewer episodes than ``num_shards``.
+    """
+    from tensorflow_datasets.core import naming
+
+    splits = {s: dict(r) for s, r in records.items() if r}
+    if not splits:
+        raise FileNotFoundError("no episode records to assemble")
+    _check_shards({s: len(r) for s, r in splits.items()}, num_shards)
+    final = Path(data_dir) / spec.name / spec.version
+    if (final / "dataset_info.json").is_file() and not overwrite:
+        return final
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".tmp-{spec.version}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        infos = []
+        for split, by_id in splits.items():
+            ids = sorted(by_id, key=episode_order)
+            sizes = [by_id[e].stat().st_size for e in ids]
+            ranges = shard_ranges(sizes, int(shard_mb * (1 << 20)), num_shards)
+            template = naming.ShardedFileTemplate(
+                data_dir=final, template=_TEMPLATE, dataset_name=spec.name, split=split, filetype_suffix="tfrecord"
+            )
+            for i, (a, b) in enumerate(ranges):
+                name = template.sharded_filepath(shard_index=i, num_shards=len(ranges)).name
+                _write_shard(tmp / name, [by_id[e] for e in ids[a:b]])
+            lengths = [b - a for a, b in ranges]
+            infos.append(
+                tfds.core.SplitInfo(name=split, shard_lengths=lengths, num_bytes=sum(sizes), filename_template=template)
+            )
+        info = make_builder(spec, None, data_dir).info
+        info.set_splits(tfds.core.SplitDict(infos))
+        info.write_to_directory(tmp)
+        if final.exists():  # overwrite: the old version goes only once the new one is complete
+            old = final.parent / f".old-{spec.version}-{uuid.uuid4().hex[:8]}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
 def write_rlds(
     export_dir: Path | str,
     data_dir: Path | str,
@@ -220,27 +411,27 @@ def write_rlds(
     overwrite: bool = False,
     workers: int = 1,
     png_level: int | None = None,
-    buffer_mb: int = 64,
     zlib_level: int | None = None,
+    shard_mb: int = DEFAULT_SHARD_MB,
 ) -> Path:
-    """Prepare the RLDS dataset offline; returns ``<data_dir>/<name>/<version>/``.
+    """Prepare the RLDS dataset of an HDF5 export offline; returns ``<data_dir>/<name>/<version>/``.
 
-    Sharding is TFDS's: by serialized size (64 MiB to 1 GiB a shard, up to 1024 shards), so a
-    large export is split into many ``<name>-<split>.tfrecord-NNNNN-of-MMMMM`` files on its own.
-    ``num_shards`` forces a count for every split (each split then needs that many episodes).
-    An existing dataset of the same name and version is reused unless ``overwrite``.
+    Every episode is serialized once (:func:`serialize_episodes`) to a one-record file in a
+    temporary folder, then the shards are assembled (:func:`assemble`). The build's export stage
+    does the same with the one-record files cached per episode, so a rebuild encodes only the
+    episodes that changed.
 
     Args:
         export_dir: the export root (the folder that contains ``hdf5/``).
         data_dir: the TFDS data dir.
         spec: the dataset spec, from ``spec_from_modalities`` or ``spec_from_export``.
-        num_shards: shards per split; None lets TFDS choose.
+        num_shards: shards per split; None packs shards of about ``shard_mb`` MiB.
         overwrite: regenerate even when the version already exists.
-        workers: processes reading and PNG-encoding episodes (see :func:`make_builder`).
-        png_level: PNG zlib level when the workers encode (see :func:`make_builder`).
-        buffer_mb: TFDS's in-memory shuffle buffer; beyond it examples spill to disk.
+        workers: processes reading and PNG-encoding episodes (1: this process only).
+        png_level: PNG zlib level when the workers encode; None lets TFDS encode (in this process).
         zlib_level: zlib level of the depth tensors (``Encoding.ZLIB``); None keeps TFDS's (6).
             Any level reads back the same bytes; 3 costs half of 6's time for ~30% more bytes.
+        shard_mb: target shard size in MiB.
 
     Returns:
         The dataset directory.
@@ -252,56 +443,21 @@ def write_rlds(
     files = episode_files(export_dir)
     if not files:
         raise FileNotFoundError(f"no episode files under {Path(export_dir) / 'hdf5'}/{{train,val,test}}/")
-    if num_shards is not None:
-        small = {s: len(p) for s, p in files.items() if len(p) < num_shards}
-        if num_shards < 1 or small:
-            raise ValueError(f"num_shards={num_shards} needs >= that many episodes in every split; have {small}")
-    builder = make_builder(spec, export_dir, data_dir, workers=workers, png_level=png_level)
-    config: dict[str, Any] = {
-        "try_download_gcs": False,
-        "compute_stats": tfds.download.ComputeStatsMode.SKIP,
-        "download_mode": (
-            tfds.download.GenerateMode.FORCE_REDOWNLOAD
-            if overwrite
-            else tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS
-        ),
-    }
-    if num_shards is not None:
-        if "num_shards" not in {fl.name for fl in dataclasses.fields(tfds.download.DownloadConfig)}:
-            raise ValueError("this TFDS release's DownloadConfig has no num_shards")
-        config["num_shards"] = num_shards
-    # TFDS makes <download_dir>/extracted even when nothing is downloaded: keep it out of data_dir.
-    with (
-        tempfile.TemporaryDirectory(prefix="databuild-rlds-downloads-") as download_dir,
-        _shuffle_buffer(buffer_mb),
-        _zlib_level(zlib_level),
-        _deterministic_examples(),
-    ):
-        builder.download_and_prepare(download_dir=download_dir, download_config=tfds.download.DownloadConfig(**config))
-    return Path(builder.data_dir)
-
-
-@contextlib.contextmanager
-def _deterministic_examples() -> Iterator[None]:
-    """Serialize each ``tf.train.Example`` with its feature map in key order while the dataset is written.
-
-    TFDS calls ``SerializeToString()``, whose map order is protobuf's hash order: the same episodes
-    gave other bytes in another process, so two builds of the same inputs could not be compared
-    by checksum. ``deterministic=True`` writes the same message (every reader parses it alike).
-    """
-    from tensorflow_datasets.core import example_serializer
-
-    cls = example_serializer.ExampleSerializer
-    before = cls.serialize_example
-
-    def serialize_example(self: Any, example: Any) -> Any:
-        return self.get_tf_example(example).SerializeToString(deterministic=True)
-
-    cls.serialize_example = serialize_example
-    try:
-        yield
-    finally:
-        cls.serialize_example = before
+    _check_shards({s: len(p) for s, p in files.items()}, num_shards)
+    final = Path(data_dir) / spec.name / spec.version
+    if (final / "dataset_info.json").is_file() and not overwrite:
+        return final
+    _disable_gcs()
+    with tempfile.TemporaryDirectory(prefix="databuild-rlds-records-") as tmp:
+        records: dict[str, dict[str, Path]] = {}
+        for split, paths in files.items():
+            (Path(tmp) / split).mkdir()
+            kw = {"workers": workers, "png_level": png_level, "zlib_level": zlib_level}
+            for path, eid, data in serialize_episodes(paths, spec, **kw):
+                dest = Path(tmp) / split / f"{path.stem}.tfrecord"
+                write_record_file(dest, data)
+                records.setdefault(split, {})[eid] = dest
+        return assemble(data_dir, spec, records, shard_mb=shard_mb, num_shards=num_shards, overwrite=overwrite)
 
 
 @contextlib.contextmanager
@@ -326,24 +482,6 @@ def _zlib_level(level: int | None) -> Iterator[None]:
         yield
     finally:
         tensor_feature.zlib = before
-
-
-@contextlib.contextmanager
-def _shuffle_buffer(megabytes: int) -> Iterator[None]:
-    """Cap TFDS's in-memory shuffle buffer (1 GB in 4.9.2 and 4.9.10) at ``megabytes``.
-
-    TFDS holds every serialized example of a split in memory until the buffer is full and only
-    then spills to bucket files on disk; the cap keeps the writer's memory bounded whatever the
-    dataset size. The buffer size is a module constant, read when examples are added.
-    """
-    from tensorflow_datasets.core import shuffle
-
-    before = shuffle.MAX_MEM_BUFFER_SIZE
-    shuffle.MAX_MEM_BUFFER_SIZE = int(megabytes) << 20
-    try:
-        yield
-    finally:
-        shuffle.MAX_MEM_BUFFER_SIZE = before
 
 
 def read_back(dataset_dir: Path | str, split: str = "train") -> Any:
