@@ -112,6 +112,8 @@ def main() -> None:
         rep = run_build(raw, fixed_calib, work / f"out-{n}", DEFAULT_PIPELINE)
         rows["calibration fix"] = time.perf_counter() - t0
         aligned = rep["stages"]["align"]["computed"]
+        encoded = rep["stages"]["export_rlds"]["episodes_encoded"]
+        read = rep["stages"]["verify"].get("episodes_read", {})
         fan: dict[int, float] = {}
         warm: dict[int, float] = {}
         four = _subset(sim, work / "raw-4", 4)
@@ -143,7 +145,8 @@ def main() -> None:
     print(f"cost growth 4x episodes: {rows[f'cold {sizes[-1]}'] / base:4.2f}x the time (target <= 4.4x)")
     cold = rows[f"cold {sizes[-1]}"]
     print(
-        f"calibration fix, {touched} of {sizes[-1]} episodes ({aligned} re-aligned): {rows['calibration fix']:6.1f} s "
+        f"calibration fix, {touched} of {sizes[-1]} episodes ({aligned} re-aligned, {encoded} RLDS-encoded, "
+        f"verify read {read}): {rows['calibration fix']:6.1f} s "
         f"= {rows['calibration fix'] / cold:5.1%} of the cold build (target <= 15%)"
     )
     print(

@@ -341,7 +341,8 @@ def assemble_dataset(
         stats = export_stage.write_stats(exported, staging, ctx.cfg.export.stats.model_dump())
         rlds_counts = export_stage.export_rlds(staging, ctx, dataset, version, keys, shapes)
         layouts = _export_layouts(staging, ctx, dataset, keys)
-        verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_counts.pop("key"))
+        rlds_key, rlds_episodes = rlds_counts.pop("key"), rlds_counts.pop("episode_keys")
+        verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
         write_json_atomic(staging / "splits.json", result.to_json(ledger))
         previews = _copy_previews(records, staging)
         sheets = presentation.preview_sheets(records, ctx, staging)
@@ -363,7 +364,9 @@ def assemble_dataset(
                 Stage.STATS.value: {"computed": 1 if stats["files"] else 0, "cached": 0, "seconds": stats["seconds"]},
                 Stage.EXPORT_RLDS.value: rlds_counts,
                 Stage.EXPORT_LAYOUTS.value: {k: v for k, v in layouts.items() if k != "files"},
-                Stage.VERIFY.value: {k: verified.pop(k) for k in ("computed", "cached", "seconds") if k in verified},
+                Stage.VERIFY.value: {
+                    k: verified.pop(k) for k in ("computed", "cached", "seconds", "episodes_read") if k in verified
+                },
                 Stage.PREVIEW.value: sheets,
             },
         )

@@ -30,7 +30,8 @@ from tasks.vocab import ModalityKind, Split, Stage
 
 PARTIALS = "stats_partials.json"
 RLDS_RECORD = "episode.tfrecord"  # one serialized RLDS episode (a one-record TFRecord file)
-VERIFY_VERSION = 1
+VERIFY_VERSION = 2  # 2: per-episode findings cached (verify_episode)
+VERIFY_STATE = "verify_episode.json"
 #: Statistics key of each non-modality array the export writes (RLDS step names).
 ARRAY_KEYS = {"state": "state", "actions": "action", "action_joint": "action_joint"}
 #: Channel names where the normalization mask depends on them (gripper and quaternion unnormalised).
@@ -270,13 +271,14 @@ def export_rlds(
     PNG-encoded on ``runner.max_workers`` processes. With no exported episode nothing is written.
 
     Returns:
-        ``computed``/``cached`` (the dataset), ``episodes_encoded``/``episodes_reused``, seconds, key.
+        ``computed``/``cached`` (the dataset), ``episodes_encoded``/``episodes_reused``, seconds, the
+        dataset's ``key`` and each episode's record key (``episode_keys``).
     """
     from tasks.rlds.spec import spec_from_modalities
 
     t0 = time.perf_counter()
     if not hdf5_keys:
-        return {"computed": 0, "cached": 0, "seconds": 0.0, "key": None}
+        return {"computed": 0, "cached": 0, "seconds": 0.0, "key": None, "episode_keys": {}}
     spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
     jobs = _rlds_jobs(staging, ctx, spec, hdf5_keys)
     inputs = {"episodes": [f"{j['split']}/{j['episode_id']}/{j['key']}" for j in jobs], "dataset": dataset,
@@ -304,17 +306,48 @@ def export_rlds(
         "episodes_reused": len(jobs) - encoded,
         "seconds": round(time.perf_counter() - t0, 4),
         "key": key,
+        "episode_keys": {j["episode_id"]: j["key"] for j in jobs},
+    }
+
+
+def _verify_episode_keys(
+    ctx: BuildContext, target_files: dict[str, str], loader: str, episodes: dict[str, str]
+) -> dict[str, str]:
+    """Episode id -> the cache key of its verification through ``loader``, from its content key there.
+
+    The content key is the episode's ``export_rlds_episode`` key for RLDS (its serialized record)
+    and its ``export_hdf5`` key for HDF5 (its file): an episode whose bytes did not change is not
+    read again, whichever version it is published in.
+    """
+    settings = ctx.cfg.slice("export.verify_frame_stride")
+    return {
+        eid: stage_key(
+            Stage.VERIFY_EPISODE.value,
+            VERIFY_VERSION,
+            settings,
+            {"loader": loader, "episode": key, "targets": target_files},
+        )
+        for eid, key in episodes.items()
     }
 
 
 def verify(
-    staging: Path, ctx: BuildContext, dataset: str, version: str, hdf5_keys: list[str], rlds_cached_key: str | None
+    staging: Path,
+    ctx: BuildContext,
+    dataset: str,
+    version: str,
+    hdf5_keys: list[str],
+    rlds_key: str | None,
+    rlds_episode_keys: dict[str, str],
 ) -> dict[str, Any]:
     """Load the staged exports through real dataloaders for every configured target (``conf/targets``).
 
     ``tf.data`` over the RLDS dataset and a PyTorch ``DataLoader`` over the HDF5 files: shapes,
-    dtypes, ranges, no NaN, and a masked-input forward pass. Cached on the exports' keys and the
-    target files, so an unchanged export is not re-read.
+    dtypes, ranges, no NaN, and a masked-input forward pass. Cached twice: on the exports' keys and
+    the target files (an unchanged export is not re-read), and per episode and loader
+    (``verify_episode``): an episode verified before with the same content and targets is not
+    decoded again, its findings are merged into the result (a calibration fix re-reads only the
+    episodes it changed). The RLDS dataset is still opened and every verified record parsed.
     """
     from tasks.targets import load_target
 
@@ -324,13 +357,24 @@ def verify(
     paths = {name: ctx.target_conf(name) for name in ctx.cfg.export.targets}
     targets = [load_target(p) for p in paths.values()]
     target_files = {name: _sha256(p) for name, p in paths.items()}
-    inputs = {"episodes": sorted(hdf5_keys), "rlds": rlds_cached_key, "targets": target_files}
+    inputs = {"episodes": sorted(hdf5_keys), "rlds": rlds_key, "targets": target_files}
     settings = ctx.cfg.slice("export.verify_max_episodes", "export.verify_frame_stride")
     key = stage_key(Stage.VERIFY.value, VERIFY_VERSION, settings, inputs)
+    hdf5 = {eid: k for _, eid, k in (entry.split("/") for entry in hdf5_keys)}
+    episode_keys = {
+        "hdf5": _verify_episode_keys(ctx, target_files, "hdf5", hdf5),
+        "rlds": _verify_episode_keys(ctx, target_files, "rlds", rlds_episode_keys),
+    }
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         from tasks.verify import verify_export
 
+        known: dict[str, dict[str, Any]] = {}
+        for loader, keys in episode_keys.items():
+            for eid, k in keys.items():
+                if ctx.cache.lookup(Stage.VERIFY_EPISODE.value, k) is not None:
+                    state = ctx.cache.dir(Stage.VERIFY_EPISODE.value, k) / VERIFY_STATE
+                    known.setdefault(loader, {})[eid] = json.loads(state.read_text())
         rlds_dir = staging / "rlds" / dataset / version
         result = verify_export(
             staging,
@@ -339,19 +383,38 @@ def verify(
             max_episodes=ctx.cfg.export.verify_max_episodes,
             frame_stride=ctx.cfg.export.verify_frame_stride,
             workers=(2 if ctx.cfg.export.verify_side_by_side else 1) if ctx.cfg.runner.isolate else 0,
+            known=known,
         )
+        read = result.pop("episodes")
+        for loader, states in read.items():
+            for eid, state in states.items():
+                if eid in episode_keys[loader] and eid not in known.get(loader, {}):
+                    run_cached(ctx.cache, Stage.VERIFY_EPISODE.value, episode_keys[loader][eid], _state_writer(state))
+        result["episodes_read"] = {loader: len(states) for loader, states in sorted(read.items())}
         result = json.loads(json.dumps(result).replace(str(staging), "<export>"))
         write_json_atomic(d / "verify.json", result)
         return {"verify": "verify.json"}, {"passed": result["passed"]}
 
     record, cached = run_cached(ctx.cache, Stage.VERIFY.value, key, compute)
     result = json.loads((ctx.cache.dir(Stage.VERIFY.value, key) / "verify.json").read_text())
+    if cached:  # the same exports verified before: nothing read now
+        result["episodes_read"] = {loader: 0 for loader in result.get("episodes_read", {})}
     return {
         **result,
         "computed": 0 if cached else 1,
         "cached": 1 if cached else 0,
         "seconds": round(time.perf_counter() - t0, 4),
     }
+
+
+def _state_writer(state: dict[str, Any]) -> Any:
+    """The ``compute`` of one ``verify_episode`` cache entry: the episode's findings per target."""
+
+    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+        write_json_atomic(d / VERIFY_STATE, state, indent=None)
+        return {"state": VERIFY_STATE}, {}
+
+    return compute
 
 
 def _sha256(path: Path) -> str:

@@ -135,6 +135,36 @@ class Tally:
     forward_steps: int = 0
     forward_masked_steps: int = 0  # steps with a masked modality that went through the forward pass
     issues: dict[tuple[str, str], list] = field(default_factory=dict)  # (key, what) -> [steps, first place]
+    file_problems: list[str] = field(default_factory=list)  # episode files the loader could not read
+
+    def state(self) -> dict[str, Any]:
+        """What this tally found, as JSON: for one episode, the cacheable part of a verification.
+
+        :meth:`absorb` of the states of every episode, in read order, gives the tally one pass over
+        them gives (counts summed, each issue's first place kept).
+        """
+        return {
+            "steps": self.steps,
+            "frame_steps": self.frame_steps,
+            "masked_steps": {m: int(n) for m, n in sorted(self.masked_steps.items())},
+            "forward_steps": self.forward_steps,
+            "forward_masked_steps": self.forward_masked_steps,
+            "issues": [[key, what, n, place] for (key, what), (n, place) in self.issues.items()],
+            "file_problems": list(self.file_problems),
+        }
+
+    def absorb(self, episode_id: str, state: Mapping[str, Any]) -> None:
+        """Add one episode's :meth:`state` (read earlier, or just now) to this tally."""
+        if state["steps"]:
+            self.episodes.add(episode_id)
+        self.steps += int(state["steps"])
+        self.frame_steps += int(state["frame_steps"])
+        self.masked_steps.update({m: int(n) for m, n in state["masked_steps"].items()})
+        self.forward_steps += int(state["forward_steps"])
+        self.forward_masked_steps += int(state["forward_masked_steps"])
+        for key, what, n, place in state["issues"]:
+            self.issues.setdefault((key, what), [0, place])[0] += int(n)
+        self.file_problems += list(state["file_problems"])
 
     def issue(self, key: str, what: str, rows: np.ndarray, batch: Mapping[str, Any]) -> None:
         """Record that ``rows`` (a (B,) bool) of the batch have problem ``what`` at ``key``."""
@@ -148,12 +178,12 @@ class Tally:
 
     def result(self, **extra: Any) -> dict[str, Any]:
         """The JSON-able result: passed only with steps read, no schema problem and no issue."""
-        problems = list(self.plan.problems)
+        problems = list(self.plan.problems) + self.file_problems
         problems += [
             f"{self.target.name}: '{key}' {what} in {n} step(s), first at {place}"
             for (key, what), (n, place) in self.issues.items()
         ]
-        if not self.plan.problems and self.steps == 0:
+        if not self.plan.problems and not self.file_problems and self.steps == 0:
             problems.append(f"{self.target.name}: no steps read from the export")
         unavailable = list(self.plan.unavailable)
         if unavailable and problems == unavailable:  # only missing inputs: the target does not apply
@@ -308,11 +338,13 @@ def verify_hdf5(export_dir: Path, targets: Sequence[Target], *, max_episodes: in
     return impl.verify_hdf5(Path(export_dir), targets, max_episodes=max_episodes, **kw)
 
 
-def _verify_loader(job: tuple[str, str], targets: list[Target], max_episodes: int, frame_stride: int) -> list[dict]:
-    """One loader's per-target results (runs in a worker process)."""
+def _verify_loader(
+    job: tuple[str, str], targets: list[Target], max_episodes: int, frame_stride: int, known: Mapping[str, Any]
+) -> dict[str, Any]:
+    """One loader's result (runs in a worker process)."""
     loader, where = job
     fn = verify_rlds if loader == "rlds" else verify_hdf5
-    return fn(Path(where), targets, max_episodes=max_episodes, frame_stride=frame_stride)["targets"]
+    return fn(Path(where), targets, max_episodes=max_episodes, frame_stride=frame_stride, known=known.get(loader))
 
 
 def verify_export(
@@ -323,6 +355,7 @@ def verify_export(
     max_episodes: int = 100,
     workers: int = 2,
     frame_stride: int = FRAME_STRIDE,
+    known: Mapping[str, Mapping[str, Mapping[str, Mapping[str, Any]]]] | None = None,
 ) -> dict:
     """Both loaders for every target: ``{"passed": all, "targets": [rlds results..., hdf5 results...]}``.
 
@@ -335,11 +368,14 @@ def verify_export(
         workers: 2 runs the two loaders side by side, each in a process of its own; 1 runs them one
             after the other, each in a process of its own (peak memory: one loader's, ~1.3 GB for
             tensorflow's); 0 runs both in this process.
-        frame_stride: frames are decoded on every ``frame_stride``-th step of an episode and its last
-            (1: every step); every step's vectors, mask and language are checked either way.
+        frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
+            every step's vectors, mask and language are checked either way.
+        known: loader (``rlds``, ``hdf5``) -> episode id -> target name -> :meth:`Tally.state` of
+            episodes verified before, which are not read again (their findings are merged).
 
     Returns:
-        The JSON-able combined result.
+        The JSON-able combined result, with ``episodes``: loader -> episode id -> target name -> the
+        state of each episode read now.
     """
     from tasks.parallel import bounded_map, in_subprocess
 
@@ -349,16 +385,17 @@ def verify_export(
         jobs.insert(0, ("rlds", str(rlds_dir)))
     else:
         not_verified = [f"{t.name}: rlds (no rlds_dir given)" for t in targets if "rlds" in t.loaders]
-    args = (list(targets), max_episodes, frame_stride)
+    args = (list(targets), max_episodes, frame_stride, dict(known or {}))
     if workers == 1:
         per_loader = [in_subprocess(_verify_loader, job, *args) for job in jobs]
     else:  # 0: both here (bounded_map runs in this process below 2 workers)
         per_loader = list(bounded_map(_verify_loader, jobs, workers=workers, args=args))
-    results = [r for rs in per_loader for r in rs]
+    results = [r for out in per_loader for r in out["targets"]]
     return {
         "passed": all(r["passed"] for r in results),
         "export_dir": str(export_dir),
         "rlds_dir": None if rlds_dir is None else str(rlds_dir),
         "targets": results,
         "not_verified": not_verified,
+        "episodes": {out["loader"]: out.get("episodes", {}) for out in per_loader},
     }

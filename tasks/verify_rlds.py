@@ -9,7 +9,7 @@ kept. The checks and the result are :mod:`tasks.verify`'s; the tiny policy here 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -99,6 +99,7 @@ def episode_pipeline(
     *,
     take: int,
     frame_stride: int = FRAME_STRIDE,
+    skip: Sequence[str] = (),
 ) -> tf.data.Dataset:
     """The split's first ``take`` episodes, one element per episode, as the targets' loaders read them.
 
@@ -106,6 +107,7 @@ def episode_pipeline(
     instruction for all T steps, ``framed`` (T,) bool (every ``frame_stride``-th step and the last, as
     :func:`tasks.verify.frame_steps`), and for each (camera, height, width) in ``sizes`` the framed
     steps' PNGs decoded and resized, ``(F, height, width, 3)`` uint8 (the only frames decoded).
+    Episodes whose ``episode_metadata/episode_id`` is in ``skip`` are left out before any decoding.
     """
     # one shard open at a time: TFDS's default interleave keeps 16 shard readers (and their buffered
     # episodes) in flight, ~270 MB more at 8+ shards; verification reads in order anyway
@@ -113,6 +115,11 @@ def episode_pipeline(
     episodes = builder.as_dataset(
         split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read
     ).take(take)
+    if skip:
+        skipped_ids = tf.constant(list(skip), tf.string)
+        episodes = episodes.filter(
+            lambda ep: tf.logical_not(tf.reduce_any(tf.equal(ep["episode_metadata"]["episode_id"], skipped_ids)))
+        )
     stride = tf.constant(max(frame_stride, 1), tf.int32)
 
     def one(episode: dict[str, Any]) -> dict[str, Any]:
@@ -140,6 +147,24 @@ def episode_pipeline(
         return out
 
     return episodes.map(one).prefetch(2)
+
+
+def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> list[str]:
+    """The ``episode_metadata/episode_id`` of the split's first ``take`` episodes, in read order.
+
+    Every record is parsed (what a loader's first step does) but no frame is decoded.
+    """
+    meta = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features else {}
+    if "episode_id" not in meta:
+        return []
+    read = tfds.ReadConfig(interleave_cycle_length=1)
+    ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read)
+    ids = ds.take(take).map(lambda ep: ep["episode_metadata"]["episode_id"])
+    return [_text(e) for e in ids.as_numpy_iterator()]
+
+
+def _text(value: Any) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
 def target_batch(t: Target, plan: Plan, ep: dict[str, Any], has_language: bool) -> dict[str, Any]:
@@ -240,8 +265,14 @@ def verify_rlds(
     max_episodes: int = 100,
     mask_names: Sequence[str] | None = None,
     frame_stride: int = FRAME_STRIDE,
+    known: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Read the RLDS dataset as each target's loader would and check every step it yields.
+
+    With ``known`` (episode id -> target name -> :meth:`Tally.state`, from an earlier verification
+    of the same episode record), those episodes are parsed but not decoded or checked again: their
+    findings are merged in read order, so the result is the one a full pass would give. The
+    findings of the episodes read now are returned per episode (``episodes``), for the caller to keep.
 
     Args:
         dataset_dir: ``<data_dir>/<name>/<version>/`` (holds ``dataset_info.json``).
@@ -249,9 +280,13 @@ def verify_rlds(
         max_episodes: episodes read per target, over the splits in train, val, test order.
         mask_names: the modality mask's names, when the dataset's ``modality_mask`` doc does not list them.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step).
+        known: findings of episodes verified before (see above); an episode is known only when
+            every active target has a state for it.
 
     Returns:
-        ``{"loader": "rlds", "passed", "dataset_dir", "splits", "targets": [per-target result]}``.
+        ``{"loader": "rlds", "passed", "dataset_dir", "splits", "targets": [per-target result],
+        "episodes": {episode id: {target name: state}}}`` (the episodes read now, by their
+        ``episode_metadata/episode_id``).
     """
     builder = tfds.builder_from_directory(str(dataset_dir))
     schema = rlds_schema(builder, dataset_dir)
@@ -275,23 +310,44 @@ def verify_rlds(
             active.append((t, plan, Tally(t, "rlds", plan)))
     # one tf.data pass for every target: each frame is decoded once, resized once per size a target reads
     per_split: dict[str, int] = {}
+    states: dict[str, dict[str, Any]] = {}
     if active:
         sizes = _frame_sizes(active)
         policies = {t.name: NumpyPolicy(t) for t, _, _ in active}
+        names = [t.name for t, _, _ in active]
+        reuse = {e: s for e, s in (known or {}).items() if all(n in s for n in names)}
+        def check(ep: dict[str, Any]) -> None:
+            eid = _text(ep["episode_id"])
+            for t, plan, tally in active:
+                one = Tally(t, "rlds", plan)
+                batch = target_batch(t, plan, ep, schema.has_language)
+                check_batch(one, batch)
+                framed = rows(batch, batch[FRAMES], cameras=[c.name for c in t.cameras])
+                if len(framed[FRAMES]):
+                    check_forward(one, policies[t.name](framed), framed)
+                states.setdefault(eid, {})[t.name] = one.state()
+                tally.absorb(eid, one.state())
+
         lead = active[0][2]  # every active tally sees the same episodes
         for split in splits:
             left = max_episodes - len(lead.episodes)
             if left <= 0:
                 break
             before = len(lead.episodes)
-            pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride)
-            for ep in pipeline.as_numpy_iterator():
-                for t, plan, tally in active:
-                    batch = target_batch(t, plan, ep, schema.has_language)
-                    check_batch(tally, batch)
-                    framed = rows(batch, batch[FRAMES], cameras=[c.name for c in t.cameras])
-                    if len(framed[FRAMES]):
-                        check_forward(tally, policies[t.name](framed), framed)
+            order = episode_ids(builder, split, take=left) if reuse else []
+            skip = [e for e in order if e in reuse]
+            pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride, skip=skip)
+            fresh = pipeline.as_numpy_iterator()
+
+            if not order:  # nothing known: every episode, as it comes
+                for ep in fresh:
+                    check(ep)
+            for eid in order:  # known episodes merged where they stand in the read order
+                if eid in reuse:
+                    for t, _, tally in active:
+                        tally.absorb(eid, reuse[eid][t.name])
+                else:
+                    check(next(fresh))
             per_split[split] = len(lead.episodes) - before
     for t, _, tally in active:
         by_name[t.name] = tally.result(splits=per_split)
@@ -302,4 +358,5 @@ def verify_rlds(
         "dataset_dir": str(dataset_dir),
         "splits": splits,
         "targets": results,
+        "episodes": states,
     }

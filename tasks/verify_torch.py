@@ -12,8 +12,8 @@ Each step is mapped to the target's inputs (cameras resized to the model's input
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -190,7 +190,7 @@ class SharedSteps(ExportSteps):
 
 def scan_episodes(
     files: Sequence[Path], t: Target, plan: Plan, frame_stride: int = FRAME_STRIDE
-) -> tuple[list[Episode], list[str]]:
+) -> tuple[list[Episode], list[tuple[Path, str]]]:
     """Step count, the target's mask bits and the instruction of each file; files that cannot be read are problems.
 
     Each episode's frames are read on the steps :func:`tasks.verify.frame_steps` picks.
@@ -208,7 +208,7 @@ def scan_episodes(
             bad = {k: "missing" if d is None else f"{d.shape[0]} rows" for k, d in datasets.items()}
             bad = {k: v for k, v in bad.items() if v != f"{steps} rows"}
             if bad:
-                problems.append(f"{t.name}: {path.name} cannot be read for {bad} (T={steps})")
+                problems.append((path, f"{t.name}: {path.name} cannot be read for {bad} (T={steps})"))
                 continue
             full = np.asarray(f["modality_mask"][()], bool) if "modality_mask" in f else np.ones(0, bool)
             names = [_text(n) for n in f["modality_mask"].attrs["names"]] if "modality_mask" in f else []
@@ -277,6 +277,23 @@ def _numpy(batch: dict[str, Any]) -> dict[str, Any]:
     return {k: v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=object) for k, v in batch.items()}
 
 
+def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: dict[str, dict[str, Tally]]) -> None:
+    """One DataLoader batch of the target's inputs, checked episode by episode into ``states``."""
+    arrays = _numpy(batch)
+    cams = [c.name for c in t.cameras]
+    episodes = arrays[EPISODE]
+    for eid in dict.fromkeys(episodes.tolist()):
+        here = episodes == eid
+        part = {k: v[here] for k, v in arrays.items()}
+        picked = part[FRAMES]
+        part |= {c: part[c][picked] for c in cams}  # the loader's zeros on the other steps
+        tally = states[eid][t.name]
+        check_batch(tally, part)
+        if picked.any():
+            sub = _select(batch, here & arrays[FRAMES])
+            check_forward(tally, policy(sub).numpy(), rows(part, picked, cams))
+
+
 def verify_hdf5(
     export_dir: Path,
     targets: Sequence[Target],
@@ -285,8 +302,14 @@ def verify_hdf5(
     batch_size: int = 32,
     num_workers: int = 0,
     frame_stride: int = FRAME_STRIDE,
+    known: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Read the HDF5 export through a torch DataLoader per target and check every step it yields.
+
+    With ``known`` (episode id -> target name -> :meth:`Tally.state`, from an earlier verification
+    of the same episode file), those files are not read again: their findings are merged in read
+    order, so the result is the one a full pass would give. The findings of the episodes read now
+    are returned per episode (``episodes``), for the caller to keep.
 
     Args:
         export_dir: the export root (holds ``hdf5/<split>/*.h5``).
@@ -295,14 +318,23 @@ def verify_hdf5(
         batch_size: steps per batch.
         num_workers: DataLoader worker processes (0: in this process, the cheap default).
         frame_stride: frames are read on every ``frame_stride``-th step and the last (1: every step).
+        known: findings of episodes verified before (see above); an episode is known only when
+            every target that reads HDF5 has a state for it.
 
     Returns:
-        ``{"loader": "hdf5", "passed", "export_dir", "splits", "targets": [per-target result]}``.
+        ``{"loader": "hdf5", "passed", "export_dir", "splits", "targets": [per-target result],
+        "episodes": {episode id: {target name: state}}}`` (the episodes read now).
     """
     files = export_files(export_dir)
     chosen = files[:max_episodes]
+    schema = hdf5_schema(files[0][1]) if files else None
+    plans = {t.name: plan_target(t, schema) for t in targets if schema is not None and Loader.HDF5 in t.loaders}
+    readers = [name for name, plan in plans.items() if not plan.problems]
+    reuse = {e: s for e, s in (known or {}).items() if all(n in s for n in readers)}
+    unread = [p for _, p in chosen if p.stem not in reuse]
     done: dict[str, dict[str, Any]] = {}  # targets with a result already (skipped, or nothing to read)
     tallies: dict[str, Tally] = {}
+    states: dict[str, dict[str, Tally]] = {}  # episode id -> target name -> what it found (read now)
     active: list[tuple[Target, Plan, list[Episode]]] = []
     for t in targets:
         if Loader.HDF5 not in t.loaders:
@@ -312,9 +344,15 @@ def verify_hdf5(
             plan = Plan((), {}, (f"{t.name}: no episode files under {Path(export_dir) / 'hdf5'}/{{train,val,test}}/",))
             done[t.name] = Tally(t, "hdf5", plan).result()
             continue
-        plan = plan_target(t, hdf5_schema(files[0][1]))
-        episodes, problems = ([], []) if plan.problems else scan_episodes([p for _, p in chosen], t, plan, frame_stride)
-        tallies[t.name] = Tally(t, "hdf5", replace(plan, problems=plan.problems + tuple(problems)))
+        plan = plans[t.name]
+        tallies[t.name] = Tally(t, "hdf5", plan)
+        if plan.problems:
+            continue
+        episodes, problems = scan_episodes(unread, t, plan, frame_stride)
+        for path in unread:
+            states.setdefault(path.stem, {})[t.name] = Tally(t, "hdf5", plan)
+        for path, problem in problems:
+            states[path.stem][t.name].file_problems.append(problem)
         if episodes:
             active.append((t, plan, episodes))
     # targets that read the same episodes share one DataLoader pass: every frame is read and decompressed once
@@ -329,16 +367,15 @@ def verify_hdf5(
             with torch.no_grad():
                 for batch in loader:
                     for t, _, _ in members:
-                        arrays = _numpy(batch[t.name])
-                        picked = arrays[FRAMES]
-                        cams = [c.name for c in t.cameras]
-                        arrays |= {c: arrays[c][picked] for c in cams}  # the loader's zeros on the other steps
-                        check_batch(tallies[t.name], arrays)
-                        if picked.any():
-                            sub = _select(batch[t.name], picked)
-                            check_forward(tallies[t.name], policies[t.name](sub).numpy(), rows(arrays, picked, cams))
+                        _check_steps(t, batch[t.name], policies[t.name], states)
         finally:
             data.close()
+    for _, path in chosen:  # every episode's findings, in read order
+        for name, tally in tallies.items():
+            if tally.plan.problems:
+                continue
+            state = reuse[path.stem][name] if path.stem in reuse else states[path.stem][name].state()
+            tally.absorb(path.stem, state)
     split_of = {p.stem: s for s, p in chosen}
     results = []
     for t in targets:
@@ -354,4 +391,5 @@ def verify_hdf5(
         "export_dir": str(export_dir),
         "splits": sorted({s for s, _ in files}, key=[x.value for x in Split].index),
         "targets": results,
+        "episodes": {e: {n: tally.state() for n, tally in by.items()} for e, by in states.items()},
     }

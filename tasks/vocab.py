@@ -130,6 +130,7 @@ class Stage(str, Enum):
     EXPORT_RLDS_EPISODE = "export_rlds_episode"
     EXPORT_RLDS = "export_rlds"
     EXPORT_LAYOUTS = "export_layouts"
+    VERIFY_EPISODE = "verify_episode"
     VERIFY = "verify"
     PREVIEW = "preview"
     REPORT = "report"

@@ -124,6 +124,11 @@ def test_nightly_with_new_episodes_computes_only_them_and_publishes_the_next_ver
     now = {e["episode_id"]: e["split"] for e in rep["episodes"]}
     assert {k: now[k] for k in first} == first
     assert rep["splits"]["newcomers"] == 2
+    # the exports of the old episodes are reused: only the newcomers are written, encoded and read
+    fresh = len({e["episode_id"] for e in rep["episodes"] if e["split"]} & set(added))
+    stages = rep["stages"]
+    assert fresh and stages["export_hdf5"]["computed"] == fresh == stages["export_rlds"]["episodes_encoded"]
+    assert rep["stages"]["verify"]["episodes_read"] == {"hdf5": fresh, "rlds": fresh}
 
 
 def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: dict, tmp_path: Path):
@@ -153,6 +158,15 @@ def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: d
         "language": {"upstream stage re-ran": len(rig_a)},
         "process": {"upstream stage re-ran": len(rig_a), "calibration changed": len(rig_a)},
     }
+    # downstream of the episodes, only rig-a's exported episodes are written, encoded and read again
+    exported = {e["episode_id"] for e in rep["episodes"] if e["split"]}
+    changed = len(rig_a & exported)
+    assert changed and (rep["stages"]["export_hdf5"]["computed"], rep["stages"]["export_hdf5"]["cached"]) == (
+        changed, len(exported) - changed)  # fmt: skip
+    rlds = rep["stages"]["export_rlds"]
+    reused = len(exported) - changed
+    assert (rlds["computed"], rlds["episodes_encoded"], rlds["episodes_reused"]) == (1, changed, reused)
+    assert rep["stages"]["verify"]["episodes_read"] == {"hdf5": changed, "rlds": changed}
     for e in rep["episodes"]:
         align = e["stages"]["align"]
         assert align["cached"] is (e["episode_id"] not in rig_a)

@@ -397,3 +397,44 @@ def test_load_targets_unknown_name(tmp_path):
         load_targets(CONF, ["octo", "pi0"])
     with pytest.raises(ConfigError, match="no target yaml files"):
         load_targets(tmp_path)
+
+
+@pytest.mark.parametrize("loader", ["hdf5", "rlds"])
+def test_episodes_verified_before_are_not_read_and_merge_to_the_full_result(export, targets, tmp_path, loader):
+    """Per-episode findings (what a build caches) of earlier episodes, merged in read order, give the result a
+    full pass gives, issues' counts and first places included; only the other episodes are read."""
+    bad = tmp_path / "export"
+    shutil.copytree(export / "hdf5", bad / "hdf5")
+    with h5py.File(bad / "hdf5/train/ep_a.h5", "r+") as f:
+        f["observations/joint_positions"][2, 3] = np.nan
+        f["observations/joint_positions"][4, 0] = np.nan
+    with h5py.File(bad / "hdf5/train/ep_c.h5", "r+") as f:
+        f["observations/joint_positions"][0, 1] = np.nan
+    if loader == "rlds":
+        where = _rlds(bad, tmp_path / "tfds", "verify_known")
+
+        def run(**kw: Any) -> dict:
+            return verify_rlds(where, targets, **kw)
+    else:
+
+        def run(**kw: Any) -> dict:
+            return verify_hdf5(bad, targets, **kw)
+
+    full = run()
+    states = full["episodes"]
+    assert sorted(states) == sorted(EPISODES)
+    dp = _by(full, loader)["diffusion_policy"]
+    nan = "'joint_positions' has NaN/inf values in 3 step(s), first at episode"
+    assert [p for p in dp["problems"] if nan in p] and not dp["passed"]
+    for known_ids in (["ep_a"], ["ep_b", "ep_c"], sorted(EPISODES)):
+        merged = run(known={e: states[e] for e in known_ids})
+        assert merged["targets"] == full["targets"], known_ids
+        assert sorted(merged["episodes"]) == sorted(set(EPISODES) - set(known_ids))  # only those were read
+    # a known episode is trusted, not re-read: its recorded findings are what the result reports
+    doctored = {e: json.loads(json.dumps(s)) for e, s in states.items() if e == "ep_d"}
+    doctored["ep_d"]["octo"]["issues"] = [["action", "has values above 1.0", 2, "episode ep_d step 1"]]
+    octo = _by(run(known=doctored), loader)["octo"]
+    assert octo["problems"] == ["octo: 'action' has values above 1.0 in 2 step(s), first at episode ep_d step 1"]
+    # findings missing for a target count as unknown: the episode is read again
+    partial = {"ep_d": {k: v for k, v in states["ep_d"].items() if k != "octo"}}
+    assert "ep_d" in run(known=partial)["episodes"]
