@@ -135,6 +135,27 @@ def test_raw_untouched(sim: Path, first: dict):
     assert _tree_sha(sim / "raw") == first["raw_before"]
 
 
+def test_cache_records_are_json_and_nothing_is_pickled(first: dict):
+    """Every cache entry's record is JSON naming its key; no file the build wrote is a pickle (protocol 2+
+    starts with 0x80 and the protocol byte; TFRecord files, which start with a record length, are not looked at)."""
+    out = first["out"]
+    records = sorted((out / "cache").rglob("record.json"))
+    stages = {p.relative_to(out / "cache").parts[0] for p in records}
+    assert {"ingest", "align", "process", "export_hdf5", "export_rlds_episode", "export_rlds", "verify_episode",
+            "verify"} <= stages  # fmt: skip
+    for p in records:
+        record = json.loads(p.read_text())
+        assert record["key"] == p.parent.name and record["stage"] == p.relative_to(out / "cache").parts[0]
+    pickled = []
+    for p in out.rglob("*"):
+        if p.is_file() and ".tfrecord" not in p.name:
+            with open(p, "rb") as fh:
+                head = fh.read(2)
+            if len(head) == 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
+                pickled.append(p)
+    assert pickled == []
+
+
 def test_second_build_recomputes_nothing_per_episode(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
     again = run_build(sim / "raw", sim / "calib", out, DEFAULT_PIPELINE)
