@@ -46,7 +46,8 @@ class _Sampler:
         import psutil
 
         self.me = psutil.Process()
-        self.peak = {"self_mb": 0.0, "total_mb": 0.0, "largest_child_mb": 0.0}
+        self.peak: dict[str, Any] = {"self_mb": 0.0, "total_mb": 0.0, "largest_child_mb": 0.0}
+        self.peak |= {"largest_child": "", "at_peak": ""}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -59,12 +60,17 @@ class _Sampler:
                 kids = []
                 for c in self.me.children(recursive=True):
                     try:
-                        kids.append(c.memory_info().rss / 2**20)
+                        kids.append((c.memory_info().rss / 2**20, c))
                     except psutil.Error:
                         pass
             except psutil.Error:
                 continue
-            for k, v in (("self_mb", me), ("total_mb", me + sum(kids)), ("largest_child_mb", max(kids, default=0))):
+            top, child = max(kids, key=lambda x: x[0], default=(0.0, None))
+            if child is not None and top > self.peak["largest_child_mb"]:
+                self.peak["largest_child"] = _role(child)
+            if me + sum(m for m, _ in kids) > self.peak["total_mb"]:  # who holds what at the peak
+                self.peak["at_peak"] = ", ".join(f"{_role(c)} {m:.0f}" for m, c in sorted(kids, key=lambda x: -x[0]))
+            for k, v in (("self_mb", me), ("total_mb", me + sum(m for m, _ in kids)), ("largest_child_mb", top)):
                 self.peak[k] = max(self.peak[k], round(v, 1))
 
     def __enter__(self) -> _Sampler:
@@ -74,6 +80,20 @@ class _Sampler:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def _role(proc: Any) -> str:
+    """What a worker process is, from the libraries it has mapped (spawned workers share one command line)."""
+    try:
+        if "uvicorn" in " ".join(proc.cmdline()):
+            return "Prefect server"
+        maps = Path(f"/proc/{proc.pid}/maps").read_text()
+    except (OSError, Exception):
+        return "?"
+    for lib, name in (("libtorch", "torch"), ("libtensorflow", "tensorflow"), ("_pywrap_tensorflow", "tensorflow")):
+        if lib in maps:
+            return name
+    return "python"
 
 
 def child_build(raw: Path, calib: Path, out: Path) -> None:
@@ -198,7 +218,8 @@ def main() -> None:
     peak_small, peak_big = small["total_mb"], big["total_mb"]
     for n, r in ((args.small, small), (args.episodes, big)):
         print(f"peak RSS {n:3d} episodes {r['total_mb']:7.0f} MB with every worker and the Prefect server "
-              f"(build process {r['self_mb']:.0f} MB, largest child {r['largest_child_mb']:.0f} MB)")  # fmt: skip
+              f"(build process {r['self_mb']:.0f} MB, largest child {r['largest_child_mb']:.0f} MB, "
+              f"{r['largest_child']}; at the peak, its children in MB: {r['at_peak']})")  # fmt: skip
     print(f"ratio peak {args.episodes}/{args.small}   {peak_big / peak_small:8.2f}  (target <= 1.2; < 2048 MB)")
 
 
