@@ -255,7 +255,7 @@ def _write_rlds(
     records: dict[str, dict[str, Path]] = {}
     for j in jobs:
         records.setdefault(j["split"], {})[j["episode_id"]] = cache.dir(stage, j["key"]) / RLDS_RECORD
-    return builder.assemble(data_dir, spec, records, shard_mb=export["rlds_shard_mb"]), done
+    return builder.assemble(data_dir, spec, records), done
 
 
 def export_rlds(
@@ -283,13 +283,13 @@ def export_rlds(
     jobs = _rlds_jobs(staging, ctx, spec, hdf5_keys)
     inputs = {"episodes": [f"{j['split']}/{j['episode_id']}/{j['key']}" for j in jobs], "dataset": dataset,
               "version": version, "spec": ctx.spec_sha256}  # fmt: skip
-    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, ctx.cfg.slice("export.rlds_shard_mb"), inputs)
+    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, {}, inputs)
     encoded = 0
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         nonlocal encoded
         # isolated: in a process of its own, so tensorflow (~600 MB) never loads into the build process
-        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level", "rlds_shard_mb"})
+        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level"})
         args = (jobs, ctx.cache.root, d, spec, ctx.cfg.runner.max_workers, export)
         out, encoded = in_subprocess(_write_rlds, *args) if ctx.cfg.runner.isolate else _write_rlds(*args)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())

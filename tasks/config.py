@@ -149,9 +149,6 @@ class ExportConfig(_Strict):
     depth_zlib_level: int = Field(
         3, ge=1, le=9, description="zlib level of the RLDS export's depth tensors (TFDS's own is 6: twice the time)"
     )
-    rlds_shard_mb: int = Field(
-        256, ge=1, description="target MiB of one RLDS TFRecord shard (TFDS's own writer: 64 MiB to 1 GiB)"
-    )
     hdf5_layouts: tuple[Literal["contract", "robomimic", "act"], ...] = Field(
         ("contract",), description="HDF5 layouts: contract (always), robomimic, act (ALOHA)"
     )

@@ -440,17 +440,22 @@ def test_assembled_dataset_equals_what_tfds_own_writer_prepares(export, native, 
     assert info_ours.metadata == info_own.metadata and info_ours.description == info_own.description
 
 
-def test_shard_ranges():
-    assert shard_ranges([5, 5, 5, 5, 5], 10) == [(0, 2), (2, 4), (4, 5)]
-    assert shard_ranges([30, 5, 5], 10) == [(0, 1), (1, 3)]  # a record larger than a shard: a shard of its own
-    assert shard_ranges([1, 1, 1], 1 << 20) == [(0, 3)]
-    assert shard_ranges([1] * 7, 1, num_shards=3) == [(0, 2), (2, 5), (5, 7)]
+def test_shard_ranges_follow_tfds_own_writer():
+    """As many shards as TFDS's writer makes (64 MiB to 1 GiB each, a power of two), split evenly by count."""
+    mib = 1 << 20
+    assert shard_ranges([5 * mib] * 5) == [(0, 5)]  # under 64 MiB in all: one shard
+    # 100 episodes of 7 MiB: 700 MiB -> TFDS picks 8 shards (<= 700/64 = 10, a power of two)
+    assert shard_ranges([7 * mib] * 100) == [
+        (0, 12), (12, 25), (25, 38), (38, 50), (50, 62), (62, 75), (75, 88), (88, 100)
+    ]  # fmt: skip
+    assert len(shard_ranges([10 * mib] * 1000)) == 128  # 9.8 GiB: <= 156 shards of 64 MiB, >= 10 of 1 GiB
+    assert shard_ranges([1] * 7, num_shards=3) == [(0, 2), (2, 5), (5, 7)]
 
 
-def test_assembly_packs_shards_by_size_links_lone_records_and_is_atomic(export, built, tmp_path):
-    """Records packed in hash-of-id order into shards of ``shard_mb``; a shard of one record is that
-    record's file (a hard link, no copy); an existing version is kept unless overwritten, and no
-    temporary is left behind."""
+def test_assembly_orders_by_hash_links_lone_records_and_is_atomic(export, built, tmp_path):
+    """Records in hash-of-id order, concatenated byte for byte into the shards; a shard of one record is that
+    record's file (a hard link, no copy); an existing version is kept unless overwritten, and no temporary
+    is left behind."""
     root, _ = export
     spec = replace(built["spec"], name="databuild_assembled")
     records: dict[str, dict[str, Path]] = {}
@@ -458,27 +463,25 @@ def test_assembly_packs_shards_by_size_links_lone_records_and_is_atomic(export, 
         for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
             write_record_file(tmp_path / f"{eid}.tfrecord", data)
             records.setdefault(split, {})[eid] = tmp_path / f"{eid}.tfrecord"
-    sizes = {eid: p.stat().st_size for r in records.values() for eid, p in r.items()}
     order = sorted(records["train"], key=episode_order)
-    # a shard size that holds the first two records in hash order but not the third
-    shard_mb_bytes = sizes[order[0]] + sizes[order[1]]
     data_dir = tmp_path / "tfds"
-    ds_dir = assemble(data_dir, spec, records, shard_mb=1)
+    ds_dir = assemble(data_dir, spec, records)
     assert sorted(p.name for p in ds_dir.glob("*.tfrecord-*")) == [
         "databuild_assembled-train.tfrecord-00000-of-00001",
         "databuild_assembled-val.tfrecord-00000-of-00001",
-    ]  # every record is under 1 MiB: one shard each
+    ]  # a few KiB: one shard each
     train = ds_dir / "databuild_assembled-train.tfrecord-00000-of-00001"
     assert train.read_bytes() == b"".join(records["train"][e].read_bytes() for e in order)
     val = ds_dir / "databuild_assembled-val.tfrecord-00000-of-00001"
     assert os.path.samefile(val, records["val"]["ep_val_0"])  # a lone record is linked, not copied
-    assert set(_episodes(ds_dir, "train")) == set(order)
+    assert list(_episodes(ds_dir, "train")) == order  # read in shard order: the hash order
     before = train.stat().st_mtime_ns
     assert assemble(data_dir, spec, records) == ds_dir and train.stat().st_mtime_ns == before  # kept
-    assert assemble(data_dir, spec, records, shard_mb=(shard_mb_bytes + 1) / (1 << 20), overwrite=True) == ds_dir
-    info = tfds.builder_from_directory(str(ds_dir)).info
-    assert info.splits["train"].shard_lengths == [2, 1] and info.splits["val"].shard_lengths == [1]
-    assert list(_episodes(ds_dir, "train")) == order  # read in shard order: the hash order
+    two = assemble(tmp_path / "two", spec, {"train": records["train"]}, num_shards=2)
+    info = tfds.builder_from_directory(str(two)).info
+    assert info.splits["train"].shard_lengths == [2, 1] and list(_episodes(two, "train")) == order
+    assert assemble(data_dir, spec, records, overwrite=True) == ds_dir
+    assert train.stat().st_mtime_ns != before and set(_episodes(ds_dir, "val")) == {"ep_val_0"}
     assert sorted(p.name for p in (data_dir / "databuild_assembled").iterdir()) == ["1.0.0"]
     with pytest.raises(FileNotFoundError, match="no episode records"):
         assemble(data_dir, spec, {"train": {}})

@@ -225,8 +225,8 @@ def make_builder(
     return cls(data_dir=str(data_dir))
 
 
-#: Target bytes of one TFRecord shard (TFDS's own writer aims at 64 MiB to 1 GiB a shard).
-DEFAULT_SHARD_MB = 256
+#: Bytes a TFRecord file adds around each record (length, its CRC, the data's CRC).
+RECORD_OVERHEAD = 16
 _TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"  # TFDS's default file names
 
 
@@ -289,20 +289,19 @@ def episode_order(episode_id: str) -> str:
     return hashlib.sha256(episode_id.encode()).hexdigest()
 
 
-def shard_ranges(sizes: list[int], shard_bytes: int, num_shards: int | None = None) -> list[tuple[int, int]]:
-    """``(start, stop)`` ranges of the records in each shard: greedy up to ``shard_bytes``, or ``num_shards`` even."""
-    if num_shards is not None:
-        bounds = np.linspace(0, len(sizes), num_shards + 1).round().astype(int)
-        return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    out: list[tuple[int, int]] = []
-    start, total = 0, 0
-    for i, size in enumerate(sizes):
-        if i > start and total + size > shard_bytes:
-            out.append((start, i))
-            start, total = i, 0
-        total += size
-    out.append((start, len(sizes)))
-    return out
+def shard_ranges(sizes: list[int], num_shards: int | None = None) -> list[tuple[int, int]]:
+    """``(start, stop)`` of the records in each shard, in order: as many shards as TFDS's own writer makes.
+
+    TFDS's rule (``ShardConfig.calculate_number_shards``: shards of 64 MiB to 1 GiB, a power of two
+    up to 512 or a multiple of 1024, never more than the examples) on the split's serialized size,
+    and its even split by example count (``get_shard_boundaries``); ``num_shards`` overrides the count.
+    """
+    from tensorflow_datasets.core.utils import shard_utils
+
+    payload = sum(sizes) - RECORD_OVERHEAD * len(sizes)  # TFDS counts the serialized examples, then adds its own
+    n = num_shards or shard_utils.ShardConfig.calculate_number_shards(payload, len(sizes))
+    bounds = [0, *shard_utils.get_shard_boundaries(len(sizes), n)]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def _write_shard(dest: Path, sources: list[Path]) -> None:
@@ -332,14 +331,14 @@ def assemble(
     spec: RldsSpec,
     records: Mapping[str, Mapping[str, Path]],
     *,
-    shard_mb: float = DEFAULT_SHARD_MB,
     num_shards: int | None = None,
     overwrite: bool = False,
 ) -> Path:
     """The TFDS dataset ``<data_dir>/<name>/<version>/`` from one-record files; it appears complete or not at all.
 
-    Each split's records are ordered by a hash of the episode id and packed into shards of about
-    ``shard_mb`` MiB (``<name>-<split>.tfrecord-NNNNN-of-MMMMM``, TFDS's names). ``dataset_info.json``,
+    Each split's records are ordered by a hash of the episode id and split into as many shards as
+    TFDS's own writer would make (:func:`shard_ranges`; ``<name>-<split>.tfrecord-NNNNN-of-MMMMM``,
+    TFDS's names). ``dataset_info.json``,
     ``features.json`` and ``metadata.json`` are TFDS's own, from the builder's ``DatasetInfo`` with
     the split infos set. An existing dataset of the same name and version is kept unless ``overwrite``.
 
@@ -347,8 +346,7 @@ def assemble(
         data_dir: the TFDS data dir.
         spec: the dataset spec.
         records: split -> episode id -> its one-record TFRecord file (:func:`write_record_file`).
-        shard_mb: target shard size in MiB.
-        num_shards: shards per split, instead of ``shard_mb`` (each split needs that many episodes).
+        num_shards: shards per split, instead of TFDS's count (each split needs that many episodes).
         overwrite: replace an existing dataset of this name and version.
 
     Returns:
@@ -375,7 +373,7 @@ def assemble(
         for split, by_id in splits.items():
             ids = sorted(by_id, key=episode_order)
             sizes = [by_id[e].stat().st_size for e in ids]
-            ranges = shard_ranges(sizes, int(shard_mb * (1 << 20)), num_shards)
+            ranges = shard_ranges(sizes, num_shards)
             template = naming.ShardedFileTemplate(
                 data_dir=final, template=_TEMPLATE, dataset_name=spec.name, split=split, filetype_suffix="tfrecord"
             )
@@ -412,7 +410,6 @@ def write_rlds(
     workers: int = 1,
     png_level: int | None = None,
     zlib_level: int | None = None,
-    shard_mb: int = DEFAULT_SHARD_MB,
 ) -> Path:
     """Prepare the RLDS dataset of an HDF5 export offline; returns ``<data_dir>/<name>/<version>/``.
 
@@ -425,13 +422,12 @@ def write_rlds(
         export_dir: the export root (the folder that contains ``hdf5/``).
         data_dir: the TFDS data dir.
         spec: the dataset spec, from ``spec_from_modalities`` or ``spec_from_export``.
-        num_shards: shards per split; None packs shards of about ``shard_mb`` MiB.
+        num_shards: shards per split; None: as many as TFDS's own writer makes.
         overwrite: regenerate even when the version already exists.
         workers: processes reading and PNG-encoding episodes (1: this process only).
         png_level: PNG zlib level when the workers encode; None lets TFDS encode (in this process).
         zlib_level: zlib level of the depth tensors (``Encoding.ZLIB``); None keeps TFDS's (6).
             Any level reads back the same bytes; 3 costs half of 6's time for ~30% more bytes.
-        shard_mb: target shard size in MiB.
 
     Returns:
         The dataset directory.
@@ -457,7 +453,7 @@ def write_rlds(
                 dest = Path(tmp) / split / f"{path.stem}.tfrecord"
                 write_record_file(dest, data)
                 records.setdefault(split, {})[eid] = dest
-        return assemble(data_dir, spec, records, shard_mb=shard_mb, num_shards=num_shards, overwrite=overwrite)
+        return assemble(data_dir, spec, records, num_shards=num_shards, overwrite=overwrite)
 
 
 @contextlib.contextmanager
