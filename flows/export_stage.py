@@ -240,10 +240,8 @@ def _write_rlds(
         zlib_level=export["depth_zlib_level"],
     )
     done = 0
-    for path, eid, data in encoded:
-        job = misses[str(path)]
-        if eid != job["episode_id"]:
-            raise ValueError(f"{path}: holds episode {eid!r}, expected {job['episode_id']!r}")
+    for path, _, data in encoded:
+        job = misses[str(path)]  # read_episode checked that the file holds the episode its name says
 
         def compute(d: Path, data: bytes = data) -> tuple[dict[str, str], dict[str, Any]]:
             builder.write_record_file(d / RLDS_RECORD, data)

@@ -18,6 +18,7 @@ import numpy as np
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
+from tasks.rlds.spec import text
 from tasks.targets import Loader, Target
 from tasks.verify import (
     EPISODE,
@@ -160,11 +161,7 @@ def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> 
     read = tfds.ReadConfig(interleave_cycle_length=1)
     ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read)
     ids = ds.take(take).map(lambda ep: ep["episode_metadata"]["episode_id"])
-    return [_text(e) for e in ids.as_numpy_iterator()]
-
-
-def _text(value: Any) -> str:
-    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+    return [text(e) for e in ids.as_numpy_iterator()]
 
 
 def target_batch(t: Target, plan: Plan, ep: dict[str, Any], has_language: bool) -> dict[str, Any]:
@@ -317,7 +314,7 @@ def verify_rlds(
         names = [t.name for t, _, _ in active]
         reuse = {e: s for e, s in (known or {}).items() if all(n in s for n in names)}
         def check(ep: dict[str, Any]) -> None:
-            eid = _text(ep["episode_id"])
+            eid = text(ep["episode_id"])
             for t, plan, tally in active:
                 one = Tally(t, "rlds", plan)
                 batch = target_batch(t, plan, ep, schema.has_language)

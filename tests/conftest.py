@@ -6,6 +6,7 @@ import atexit
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -59,3 +60,17 @@ def reference_rig() -> Path:
     if not REFERENCE.is_dir():
         pytest.skip(f"reference rig sample not found at {REFERENCE}")
     return REFERENCE
+
+
+def new_revision(sim: Path, tmp_path: Path, rig: str, change: Callable[[dict], None]) -> tuple[Path, dict]:
+    """A copy of ``sim``'s calibration root where ``rig`` has a new revision, edited by ``change(data)``."""
+    import yaml
+
+    calib = tmp_path / "calib"
+    shutil.copytree(sim / "calib", calib)
+    src = sorted((calib / rig).glob("*.yaml"))[0]
+    data = yaml.safe_load(src.read_text())
+    data["revision"] = int(data["revision"]) + 1
+    change(data)
+    (calib / rig / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+    return calib, data

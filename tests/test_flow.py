@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from conftest import TEST_PIPELINE
+from conftest import TEST_PIPELINE, new_revision
 
 from flows.build import run_build
 from tasks.paths import DEFAULT_PIPELINE
@@ -68,18 +68,6 @@ def _fork(first: dict, tmp_path: Path) -> Path:
     out = tmp_path / "out"
     shutil.copytree(first["out"], out)
     return out
-
-
-def _new_revision(sim: Path, tmp_path: Path, rig: str, change) -> tuple[Path, dict]:
-    """A copy of the calibration root where ``rig`` has a new revision, edited by ``change``."""
-    calib = tmp_path / "calib"
-    shutil.copytree(sim / "calib", calib)
-    src = sorted((calib / rig).glob("*.yaml"))[0]
-    data = yaml.safe_load(src.read_text())
-    data["revision"] = int(data["revision"]) + 1
-    change(data)
-    (calib / rig / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
-    return calib, data
 
 
 def test_defective_rejected_with_right_check_clean_ok(sim: Path, first: dict):
@@ -194,7 +182,7 @@ def test_new_calibration_revision_reruns_only_that_rig(sim: Path, first: dict, t
         cam = data["cameras"]["rgb_primary"]
         cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
 
-    calib, data = _new_revision(sim, tmp_path, "rig-a", shift_clock)
+    calib, data = new_revision(sim, tmp_path, "rig-a", shift_clock)
     rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     first_eps = _by_id(first["report"])
@@ -341,7 +329,7 @@ def test_kinematics_provenance_metadata_and_conventions(first: dict):
 
 def test_urdf_without_the_frame_rejects_that_rigs_episodes(sim: Path, first: dict, tmp_path: Path):
     out = _fork(first, tmp_path)
-    calib, _ = _new_revision(sim, tmp_path, "rig-b", lambda d: d["robot"].update(ee_frame="panda_tool"))
+    calib, _ = new_revision(sim, tmp_path, "rig-b", lambda d: d["robot"].update(ee_frame="panda_tool"))
     rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     by = _by_id(rep)
@@ -364,7 +352,7 @@ def test_extrinsics_only_revision_keeps_alignment_and_kinematics(sim: Path, firs
     def nudge_camera(data: dict) -> None:
         data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
 
-    calib, data = _new_revision(sim, tmp_path, "rig-a", nudge_camera)
+    calib, data = new_revision(sim, tmp_path, "rig-a", nudge_camera)
     rep = run_build(sim / "raw", calib, out, TEST_PIPELINE)
     labels = json.loads((sim / "labels.json").read_text())["episodes"]
     by = _by_id(rep)

@@ -14,7 +14,7 @@ from pathlib import Path
 import h5py
 import pytest
 import yaml
-from conftest import TEST_PIPELINE
+from conftest import TEST_PIPELINE, new_revision
 
 from flows.build import run_build
 from flows.calib_diff import calib_diff
@@ -133,14 +133,12 @@ def test_nightly_with_new_episodes_computes_only_them_and_publishes_the_next_ver
 
 def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: dict, tmp_path: Path):
     out = _fork(base, tmp_path)
-    calib = tmp_path / "calib"
-    shutil.copytree(sim / "calib", calib)
-    src = sorted((calib / "rig-a").glob("*.yaml"))[0]
-    data = yaml.safe_load(src.read_text())
-    data["revision"] = int(data["revision"]) + 1
-    cam = data["cameras"]["rgb_primary"]
-    cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
-    (calib / "rig-a" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+
+    def shift_clock(data: dict) -> None:
+        cam = data["cameras"]["rgb_primary"]
+        cam["clock_offset_ns"] = int(cam["clock_offset_ns"]) + 2_000_000
+
+    calib, data = new_revision(sim, tmp_path, "rig-a", shift_clock)
     rig_a = {e["episode_id"] for e in base["report"]["episodes"] if e["calibration"]["rig_id"] == "rig-a"}
     assert rig_a and len(rig_a) < 8
     predicted = calib_diff(load_context(sim / "raw", calib, out, TEST_PIPELINE))
@@ -285,13 +283,11 @@ def _counts_computed(rep: dict) -> dict[str, int]:
 def test_calib_diff_of_an_extrinsics_fix_names_only_the_checks(sim: Path, base: dict, tmp_path: Path):
     """A camera moved (T_base_camera): consistency and the processed file re-run; alignment and FK stay cached."""
     out = _fork(base, tmp_path)
-    calib = tmp_path / "calib"
-    shutil.copytree(sim / "calib", calib)
-    src = sorted((calib / "rig-b").glob("*.yaml"))[0]
-    data = yaml.safe_load(src.read_text())
-    data["revision"] = int(data["revision"]) + 1
-    data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
-    (calib / "rig-b" / f"{src.stem}-r2.yaml").write_text(yaml.safe_dump(data))
+
+    def move_camera(data: dict) -> None:
+        data["cameras"]["rgb_primary"]["T_base_camera"][0][3] += 0.01
+
+    calib, _ = new_revision(sim, tmp_path, "rig-b", move_camera)
     cli = subprocess.run(
         [sys.executable, "-m", "flows.cli", "calib", "diff", "--raw", str(sim / "raw"), "--calib", str(calib),
          "--out", str(out), "--config", str(TEST_PIPELINE), "--json"],
