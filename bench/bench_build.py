@@ -2,7 +2,9 @@
 
 Prints, from one run:
 - the whole cold build (every stage, both exports, stats, verify): episodes/s and MB/s of raw input,
-  and the RLDS export's share of the build's stage seconds;
+  each stage's share of the stage seconds, and the RLDS export's share of the build (its records are
+  made in the HDF5 export's pass, from the same frames: their share of that pass's worker seconds,
+  plus the shards' assembly);
 - the **encode floor**: read every exported camera frame (one per control step) from raw once, PNG-encode
   each RGB frame once and write RGB and float32 depth once with HDF5 gzip level 4, on both cores (also
   with the resize to the export size, which both exports need, as a second figure);
@@ -205,12 +207,20 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     stages = big["stages"]
     stage_s = sum(v["seconds"] for v in stages.values())
+    # the RLDS records are made in the HDF5 export's pass (same workers, same frames): its share of that pass
+    hdf5_ws = stages["export_hdf5"].get("worker_seconds", 0.0)
+    rlds_ws = stages["export_rlds"].get("encode_worker_seconds", 0.0)
+    in_pass = stages["export_hdf5"]["seconds"] * rlds_ws / max(hdf5_ws + rlds_ws, 1e-9)
+    rlds_s = stages["export_rlds"]["seconds"] + in_pass
     print(f"{args.episodes} episodes at {args.image_size} px, {raw_mb:.1f} MB raw (export size: conf/modalities.yaml)")
     print(f"cold build           {big['wall']:8.1f} s  {args.episodes / big['wall']:6.2f} episodes/s  "
           f"{raw_mb / big['wall']:6.2f} MB/s raw  ({big['summary']})")  # fmt: skip
     for name in ("ingest", "align", "export_hdf5", "export_rlds", "verify"):
         s = stages.get(name, {}).get("seconds", 0.0)
         print(f"  {name:18s} {s:8.1f} s  {s / stage_s:6.1%} of stage seconds")
+    print(f"RLDS export          {rlds_s:8.1f} s  {rlds_s / big['wall']:6.1%} of the build: its records' share of the "
+          f"export pass ({in_pass:.1f} s: {rlds_ws:.1f} of {hdf5_ws + rlds_ws:.1f} worker seconds) + the assembly "
+          f"({stages['export_rlds']['seconds']:.1f} s)")  # fmt: skip
     print(f"encode floor         {floor:8.1f} s  (read raw frames, PNG-encode RGB, HDF5 gzip 4 RGB + depth, 2 cores)")
     print(f"  with the resize    {floor_resized:8.1f} s  (frames at the export size, as both exports carry them)")
     print(f"ratio cold / floor   {big['wall'] / floor:8.2f}  (target <= 1.5); against the resized floor "

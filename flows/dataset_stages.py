@@ -336,10 +336,10 @@ def assemble_dataset(
     staging.mkdir()
     try:
         consistency = {r["episode_id"]: consistency_metadata(r) for r in records if r.get("episode_id") in splits}
-        exp = export_stage.export_episodes(records, splits, consistency, ctx, staging)
-        keys, shapes, exported = exp.pop("keys"), exp.pop("shapes"), exp.pop("episodes")
+        exp = export_stage.export_episodes(records, splits, consistency, ctx, staging, rlds=(dataset, version))
+        keys, shapes, exported, made = exp.pop("keys"), exp.pop("shapes"), exp.pop("episodes"), exp.pop("rlds")
         stats = export_stage.write_stats(exported, staging, ctx.cfg.export.stats.model_dump())
-        rlds_counts = export_stage.export_rlds(staging, ctx, dataset, version, keys, shapes)
+        rlds_counts = export_stage.export_rlds(staging, ctx, dataset, version, keys, shapes, made)
         layouts = _export_layouts(staging, ctx, dataset, keys)
         rlds_key, rlds_episodes = rlds_counts.pop("key"), rlds_counts.pop("episode_keys")
         verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)

@@ -26,6 +26,8 @@ from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
 from tasks.modality_spec import ModalitySpec
 from tasks.parallel import bounded_map, in_subprocess
 from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
+from tasks.rlds.episode import export_frames, read_episode
+from tasks.rlds.tfrecord import write_record_file
 from tasks.vocab import ModalityKind, Split, Stage
 
 PARTIALS = "stats_partials.json"
@@ -50,14 +52,24 @@ def episode_partials(name: str, array: Any, spec: ModalitySpec, stats: dict[str,
     return key, stats_mod.vector_partial(array.reshape(array.shape[0], -1), key, alpha=alpha).to_json()
 
 
-def export_one(job: dict[str, Any]) -> bool:
-    """Write one episode's cache entry (HDF5 file + partial statistics); runs in a worker process.
+def export_one(job: dict[str, Any]) -> dict[str, Any]:
+    """One episode's export, in a worker process: its HDF5 cache entry (file + partial statistics) and its RLDS record.
+
+    The RLDS record (``job["rlds"]``: its cache key, spec and zlib levels; None for none) is made
+    from the frames the HDF5 writer has in memory, PNG-encoded as they are written, so nothing
+    is read back; when the HDF5 entry came from cache, from that file.
 
     Returns:
-        Whether the entry came from cache (another build may have written it meanwhile).
+        ``hdf5_cached`` and ``record_cached`` (another build may have written an entry meanwhile),
+        and the worker seconds spent on each (``hdf5_seconds``, ``record_seconds``).
     """
     spec: ModalitySpec = job["spec"]
     eid = job["episode_id"]
+    cache = StageCache(Path(job["cache_root"]))
+    rlds = job.get("rlds")
+    want = rlds is not None and cache.lookup(Stage.EXPORT_RLDS_EPISODE.value, rlds["key"]) is None
+    frames: dict[str, list[Any]] = {}
+    encoding = [0.0]  # seconds spent on the record's frames inside the HDF5 writer (PNG encoding)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         partials: dict[str, Any] = {}
@@ -66,6 +78,12 @@ def export_one(job: dict[str, Any]) -> bool:
             if present:  # a masked-out modality is zeros: no statistics
                 key, partial = episode_partials(name, array, spec, job["stats"])
                 partials[key] = partial
+            if want:
+                t = time.perf_counter()
+                values = export_frames(name, array, rlds["spec"], rlds["png_level"])
+                if values is not None:
+                    frames[name] = values
+                encoding[0] += time.perf_counter() - t
 
         export_mod.write_export_episode(
             d / f"{eid}.h5",
@@ -79,8 +97,34 @@ def export_one(job: dict[str, Any]) -> bool:
         write_json_atomic(d / PARTIALS, {"episode_id": eid, "partials": partials}, indent=None)
         return {"episode": f"{eid}.h5", "partials": PARTIALS}, {}
 
-    _, cached = run_cached(StageCache(Path(job["cache_root"])), Stage.EXPORT_HDF5.value, job["key"], compute)
-    return cached
+    t0 = time.perf_counter()
+    _, hdf5_cached = run_cached(cache, Stage.EXPORT_HDF5.value, job["key"], compute)
+    t1 = time.perf_counter()
+    record_cached = True
+    if rlds is not None:
+        path = cache.dir(Stage.EXPORT_HDF5.value, job["key"]) / f"{eid}.h5"
+        write = _record_writer(path, rlds, frames)
+        _, record_cached = run_cached(cache, Stage.EXPORT_RLDS_EPISODE.value, rlds["key"], write)
+    seconds = {"hdf5_seconds": t1 - t0 - encoding[0], "record_seconds": time.perf_counter() - t1 + encoding[0]}
+    return {"hdf5_cached": hdf5_cached, "record_cached": record_cached, **seconds}
+
+
+def _record_writer(path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]]) -> Any:
+    """The ``compute`` of one ``export_rlds_episode`` entry: the episode's serialized RLDS example, framed.
+
+    TFDS's feature connectors and example serializer, and TFRecord framing of our own
+    (:mod:`tasks.rlds.tfrecord`): tensorflow is not loaded.
+    """
+
+    def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
+        from tasks.rlds.builder import EpisodeSerializer
+
+        _, example = read_episode(path, rlds["spec"], rlds["png_level"], frames=frames or None)
+        data = EpisodeSerializer(rlds["spec"], rlds["zlib_level"])(example)
+        write_record_file(d / RLDS_RECORD, data)
+        return {"record": RLDS_RECORD}, {"bytes": len(data)}
+
+    return compute
 
 
 def _extra_metadata(r: dict[str, Any], split: str, consistency: dict[str, Any]) -> dict[str, Any]:
@@ -103,17 +147,24 @@ def export_episodes(
     consistency: dict[str, dict[str, Any]],
     ctx: BuildContext,
     staging: Path,
+    rlds: tuple[str, str] | None = None,
 ) -> dict[str, Any]:
     """Every exportable episode's HDF5 file into ``staging/hdf5/<split>/``, cache misses on every core.
 
+    With ``rlds`` (the dataset's name and version), each episode's RLDS record
+    (``export_rlds_episode``) is made in the same pass, from the same frames in memory
+    (:func:`export_one`); :func:`export_rlds` then only assembles the shards.
+
     Returns:
-        computed/cached counts, seconds, the ``keys`` (``split/eid/key``), each episode's partials
-        file, steps and split, and the exported ``shapes``.
+        computed/cached counts, seconds, ``worker_seconds`` (the workers' time on the HDF5 files),
+        the ``keys`` (``split/eid/key``), each episode's partials file, steps and split, the
+        exported ``shapes``, and ``rlds``: records encoded and the worker seconds spent on them.
     """
     t0 = time.perf_counter()
     ok = [r for r in records if r["episode_id"] in splits]
     shapes = export_mod.dataset_shapes([Path(r["paths"]["processed"]) for r in ok], ctx.spec)
     cfg = ctx.cfg.export
+    rspec = None if rlds is None else _rlds_spec(ctx, shapes, *rlds)
     jobs = []
     for r in ok:
         eid = r["episode_id"]
@@ -143,11 +194,18 @@ def export_episodes(
                 "extra": extra,
                 "gzip_level": cfg.gzip_level,
                 "stats": cfg.stats.model_dump(),
+                "rlds": None if rspec is None else _record_job(ctx, rspec, key),
             }
         )
-    misses = [j for j in jobs if ctx.cache.lookup(Stage.EXPORT_HDF5.value, j["key"]) is None]
-    computed = sum(not cached for cached in bounded_map(export_one, misses, workers=ctx.cfg.runner.max_workers))
+    misses = [j for j in jobs if _missing(ctx, j)]
+    done = list(bounded_map(export_one, misses, workers=ctx.cfg.runner.max_workers))
+    computed = sum(not d["hdf5_cached"] for d in done)
     out: dict[str, Any] = {"computed": computed, "cached": len(jobs) - computed, "keys": [], "episodes": {}}
+    out["worker_seconds"] = round(sum(d["hdf5_seconds"] for d in done), 4)  # the HDF5 files' share of the pass
+    out["rlds"] = {
+        "encoded": sum(not d["record_cached"] for d in done),
+        "worker_seconds": round(sum(d["record_seconds"] for d in done), 4),
+    }
     for j in jobs:
         d = ctx.cache.dir(Stage.EXPORT_HDF5.value, j["key"])
         publish_link(d / f"{j['episode_id']}.h5", staging / "hdf5" / j["split"] / f"{j['episode_id']}.h5")
@@ -156,6 +214,37 @@ def export_episodes(
     out["shapes"] = shapes
     out["seconds"] = round(time.perf_counter() - t0, 4)
     return out
+
+
+def _rlds_spec(ctx: BuildContext, shapes: dict[str, Any], dataset: str, version: str) -> Any:
+    from tasks.rlds.spec import spec_from_modalities
+
+    return spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
+
+
+def _record_key(ctx: BuildContext, rspec: Any, hdf5_key: str) -> str:
+    """The ``export_rlds_episode`` key of an episode's serialized RLDS example.
+
+    The example depends on the episode's export (its ``export_hdf5`` key), the spec's modalities and
+    sizes (not the dataset's name or version: those are only in file names) and the zlib levels.
+    """
+    shape = {k: v for k, v in dataclasses.asdict(rspec).items() if k not in ("name", "version")}
+    settings = ctx.cfg.slice("export.png_compression", "export.depth_zlib_level")
+    inputs = {"export_hdf5": hdf5_key, "spec": shape}
+    return stage_key(Stage.EXPORT_RLDS_EPISODE.value, RLDS_STAGE_VERSION, settings, inputs)
+
+
+def _record_job(ctx: BuildContext, rspec: Any, hdf5_key: str) -> dict[str, Any]:
+    cfg = ctx.cfg.export
+    key = _record_key(ctx, rspec, hdf5_key)
+    return {"key": key, "spec": rspec, "png_level": cfg.png_compression, "zlib_level": cfg.depth_zlib_level}
+
+
+def _missing(ctx: BuildContext, job: dict[str, Any]) -> bool:
+    """Whether an export job has work: its HDF5 entry or its RLDS record is not in the cache."""
+    if ctx.cache.lookup(Stage.EXPORT_HDF5.value, job["key"]) is None:
+        return True
+    return job["rlds"] is not None and ctx.cache.lookup(Stage.EXPORT_RLDS_EPISODE.value, job["rlds"]["key"]) is None
 
 
 def _masks(finalized: dict[str, dict[str, Any]]) -> dict[str, list[bool]]:
@@ -202,94 +291,74 @@ def _steps(doc: dict[str, Any]) -> int:
 
 
 def _rlds_jobs(staging: Path, ctx: BuildContext, spec: Any, hdf5_keys: list[str]) -> list[dict[str, Any]]:
-    """One job per exported episode: its HDF5 file and the cache key of its serialized RLDS example.
-
-    The example depends on the episode's export (its ``export_hdf5`` key), the spec's modalities and
-    sizes (not the dataset's name or version: those are only in file names) and the zlib levels.
-    """
-    shape = {k: v for k, v in dataclasses.asdict(spec).items() if k not in ("name", "version")}
-    settings = ctx.cfg.slice("export.png_compression", "export.depth_zlib_level")
+    """One job per exported episode: its staged HDF5 file and the cache key of its serialized RLDS example."""
     jobs = []
     for entry in sorted(hdf5_keys):
         split, eid, hdf5_key = entry.split("/")
-        inputs = {"export_hdf5": hdf5_key, "spec": shape}
-        key = stage_key(Stage.EXPORT_RLDS_EPISODE.value, RLDS_STAGE_VERSION, settings, inputs)
         path = str(staging / "hdf5" / split / f"{eid}.h5")
-        jobs.append({"split": split, "episode_id": eid, "path": path, "key": key})
+        jobs.append({"split": split, "episode_id": eid, "path": path, **_record_job(ctx, spec, hdf5_key)})
     return jobs
 
 
-def _write_rlds(
-    jobs: list[dict[str, Any]], cache_root: Path, data_dir: Path, spec: Any, workers: int, export: dict[str, Any]
-) -> tuple[Path, int]:
-    """Serialize the episodes not yet cached (one cache entry each), then assemble every split's shards.
+def encode_record(job: dict[str, Any]) -> bool:
+    """One episode's RLDS record from its HDF5 export file (a worker process); returns whether it came from cache."""
+    compute = _record_writer(Path(job["path"]), job, {})
+    return run_cached(StageCache(Path(job["cache_root"])), Stage.EXPORT_RLDS_EPISODE.value, job["key"], compute)[1]
 
-    Returns:
-        The dataset directory and how many episodes were serialized (the rest came from cache).
-    """
-    from tasks.rlds import builder  # tensorflow loads only here, in the writer's process
 
-    cache = StageCache(cache_root)
-    stage = Stage.EXPORT_RLDS_EPISODE.value
-    misses = {j["path"]: j for j in jobs if cache.lookup(stage, j["key"]) is None}
-    encoded = builder.serialize_episodes(
-        [Path(p) for p in misses],
-        spec,
-        workers=workers,
-        png_level=export["png_compression"],
-        zlib_level=export["depth_zlib_level"],
-    )
-    done = 0
-    for path, _, data in encoded:
-        job = misses[str(path)]  # read_episode checked that the file holds the episode its name says
+def _assemble(data_dir: Path, spec: Any, records: dict[str, dict[str, Path]]) -> Path:
+    from tasks.rlds import builder  # tensorflow_datasets (not tensorflow) loads only here
 
-        def compute(d: Path, data: bytes = data) -> tuple[dict[str, str], dict[str, Any]]:
-            builder.write_record_file(d / RLDS_RECORD, data)
-            return {"record": RLDS_RECORD}, {"bytes": len(data)}
-
-        _, cached = run_cached(cache, stage, job["key"], compute)
-        done += not cached
-    crash_point("rlds")  # the episodes' records committed, the dataset not yet assembled
-    records: dict[str, dict[str, Path]] = {}
-    for j in jobs:
-        records.setdefault(j["split"], {})[j["episode_id"]] = cache.dir(stage, j["key"]) / RLDS_RECORD
-    return builder.assemble(data_dir, spec, records), done
+    return builder.assemble(data_dir, spec, records)
 
 
 def export_rlds(
-    staging: Path, ctx: BuildContext, dataset: str, version: str, hdf5_keys: list[str], shapes: dict[str, Any]
+    staging: Path,
+    ctx: BuildContext,
+    dataset: str,
+    version: str,
+    hdf5_keys: list[str],
+    shapes: dict[str, Any],
+    made: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """RLDS (TFDS) from the staged HDF5 export, features from the modality spec, cached per episode and whole.
+    """RLDS (TFDS) from the episodes' cached records, features from the modality spec; cached whole too.
 
     Each episode's serialized example is a cache entry (``export_rlds_episode``) keyed on its
-    export, so a rebuild encodes only the episodes that changed; the dataset (shards assembled from
-    those records, TFDS's metadata) is cached on all of them, the name and the version. It lands at
-    ``rlds/<dataset>/<version>/`` in the export (the ``data_dir/<name>/<version>`` shape
-    ``tfds.builder(name, data_dir=...)`` and Octo's loaders expect). Episodes are read and
-    PNG-encoded on ``runner.max_workers`` processes. With no exported episode nothing is written.
+    export, made by :func:`export_episodes` in the same pass as its HDF5 file (``made``: how many
+    it encoded and their worker seconds); a record still missing is encoded here from the staged
+    file. The dataset (shards assembled from the records, TFDS's metadata) is cached on all of
+    them, the name and the version. It lands at ``rlds/<dataset>/<version>/`` in the export (the
+    ``data_dir/<name>/<version>`` shape ``tfds.builder(name, data_dir=...)`` and Octo's loaders
+    expect). Tensorflow is never loaded. With no exported episode nothing is written.
 
     Returns:
-        ``computed``/``cached`` (the dataset), ``episodes_encoded``/``episodes_reused``, seconds, the
+        ``computed``/``cached`` (the dataset), ``episodes_encoded``/``episodes_reused``, seconds
+        (this stage's own) and ``encode_worker_seconds`` (the export workers' time on records), the
         dataset's ``key`` and each episode's record key (``episode_keys``).
     """
-    from tasks.rlds.spec import spec_from_modalities
-
     t0 = time.perf_counter()
     if not hdf5_keys:
         return {"computed": 0, "cached": 0, "seconds": 0.0, "key": None, "episode_keys": {}}
-    spec = spec_from_modalities(ctx.spec, shapes, name=dataset, version=version)
+    made = made or {"encoded": 0, "worker_seconds": 0.0}
+    spec = _rlds_spec(ctx, shapes, dataset, version)
     jobs = _rlds_jobs(staging, ctx, spec, hdf5_keys)
     inputs = {"episodes": [f"{j['split']}/{j['episode_id']}/{j['key']}" for j in jobs], "dataset": dataset,
               "version": version, "spec": ctx.spec_sha256}  # fmt: skip
     key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, {}, inputs)
-    encoded = 0
+    stage = Stage.EXPORT_RLDS_EPISODE.value
+    missing = [{**j, "cache_root": str(ctx.cache.root)} for j in jobs if ctx.cache.lookup(stage, j["key"]) is None]
+    encoded = made["encoded"] + sum(
+        not cached for cached in bounded_map(encode_record, missing, workers=ctx.cfg.runner.max_workers)
+    )
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        nonlocal encoded
-        # isolated: in a process of its own, so tensorflow (~600 MB) never loads into the build process
-        export = ctx.cfg.export.model_dump(include={"png_compression", "depth_zlib_level"})
-        args = (jobs, ctx.cache.root, d, spec, ctx.cfg.runner.max_workers, export)
-        out, encoded = in_subprocess(_write_rlds, *args) if ctx.cfg.runner.isolate else _write_rlds(*args)
+        crash_point("rlds")  # the episodes' records committed, the dataset not yet assembled
+        records: dict[str, dict[str, Path]] = {}
+        for j in jobs:
+            records.setdefault(j["split"], {})[j["episode_id"]] = ctx.cache.dir(stage, j["key"]) / RLDS_RECORD
+        # isolated: tensorflow_datasets' modules stay out of the long-lived build process
+        args = (d, spec, records)
+        out = in_subprocess(_assemble, *args) if ctx.cfg.runner.isolate else _assemble(*args)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}
 
@@ -303,6 +372,7 @@ def export_rlds(
         "episodes_encoded": encoded,
         "episodes_reused": len(jobs) - encoded,
         "seconds": round(time.perf_counter() - t0, 4),
+        "encode_worker_seconds": made["worker_seconds"],
         "key": key,
         "episode_keys": {j["episode_id"]: j["key"] for j in jobs},
     }

@@ -515,3 +515,72 @@ def test_mask_names_are_machine_readable(built):
     info = tfds.builder_from_directory(str(built["ds_dir"])).info
     assert tuple(info.metadata["modality_names"]) == built["spec"].modality_names
     assert info.metadata["image_sizes"]["rgb_wrist"] == list(built["spec"].image_sizes["rgb_wrist"])
+
+
+def test_tfrecord_framing_is_tensorflows(tmp_path):
+    """Our TF-free framing writes the bytes ``tf.io.TFRecordWriter`` writes, and tf.data reads them back."""
+    import tensorflow as tf
+
+    from tasks.rlds.tfrecord import frame, masked_crc32c
+
+    assert masked_crc32c(b"") == 0xA282EAD8  # CRC32C of nothing is 0: the mask's delta alone
+    payloads = [b"", b"x", bytes(range(256)) * 4096, np.random.default_rng(0).bytes(3_000_001)]
+    for i, data in enumerate(payloads):
+        theirs = tmp_path / f"tf-{i}.tfrecord"
+        with tf.io.TFRecordWriter(str(theirs)) as w:
+            w.write(data)
+        ours = tmp_path / f"ours-{i}.tfrecord"
+        write_record_file(ours, data)
+        assert ours.read_bytes() == theirs.read_bytes() == frame(data)
+    both = tmp_path / "two.tfrecord"
+    both.write_bytes(frame(payloads[1]) + frame(payloads[2]))
+    assert [r.numpy() for r in tf.data.TFRecordDataset(str(both))] == payloads[1:3]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary left
+
+
+def test_records_from_frames_in_memory_equal_records_read_back(export, built):
+    """The export writer's records (frames handed over from memory, PNG-encoded once) are byte for byte the
+    records of its file read back, for every episode, resized or not; a frame count off the file's fails."""
+    from tasks.rlds.builder import EpisodeSerializer
+    from tasks.rlds.episode import export_frames
+
+    root, _ = export
+    sizes = {"rgb_primary": (64, 64), "rgb_wrist": (32, 32), "depth_primary": (64, 64)}
+    for spec in (built["spec"], spec_from_export(root, sizes, name="databuild_native", version="0.1.0")):
+        serialize = EpisodeSerializer(spec, zlib_level=3)
+        for paths in episode_files(root).values():
+            for path in paths:
+                with h5py.File(path, "r") as f:
+                    arrays = {n: f["observations"][n][()] for n in (*spec.camera_names, *spec.depth_names)}
+                frames = {n: export_frames(n, a, spec, 3) for n, a in arrays.items()}
+                assert all(isinstance(v, bytes) for v in frames["rgb_primary"])
+                assert export_frames("joint_positions", arrays["rgb_primary"], spec, 3) is None
+                eid, from_memory = read_episode(path, spec, 3, frames=frames)
+                assert eid == path.stem
+                assert serialize(from_memory) == serialize(read_episode(path, spec, 3)[1])
+    with pytest.raises(ValueError, match="frame count other than T"):
+        read_episode(path, spec, 3, frames={**frames, "rgb_primary": frames["rgb_primary"][:-1]})
+
+
+def test_writing_records_never_loads_tensorflow(export, tmp_path):
+    """Serializing and framing a record loads tensorflow_datasets only: the export's workers stay small."""
+    import subprocess
+    import sys
+
+    root, _ = export
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from tasks.rlds.builder import serialize_episodes, write_record_file\n"
+        "from tasks.rlds.spec import episode_files, spec_from_export\n"
+        f"root = Path({str(root)!r})\n"
+        "spec = spec_from_export(root, name='x', version='1.0.0')\n"
+        "paths = episode_files(root)['train']\n"
+        "for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):\n"
+        f"    write_record_file(Path({str(tmp_path)!r}) / (eid + '.tfrecord'), data)\n"
+        "print(sorted(m for m in ('tensorflow', 'tensorflow_datasets') if m in sys.modules))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().splitlines()[-1] == "['tensorflow_datasets']"
+    assert len(list(tmp_path.glob("*.tfrecord"))) == 3

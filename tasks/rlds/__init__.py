@@ -1,7 +1,8 @@
 """RLDS export (TFDS) of the HDF5 export episodes, for Octo/OpenVLA-style loaders.
 
-The builder is in ``tasks.rlds.builder`` (importing it loads tensorflow); this package module
-holds only what a build needs without it, so a cached rebuild never pays for the import.
+The builder is in ``tasks.rlds.builder`` (importing it loads tensorflow_datasets, not tensorflow:
+the records are framed by ``tasks.rlds.tfrecord``); this package module holds only what a build
+needs without it, so a cached rebuild never pays for the import.
 """
 
 from __future__ import annotations

@@ -38,6 +38,7 @@ import tensorflow_datasets as tfds
 from tasks.parallel import bounded_map
 from tasks.rlds.episode import read_episode
 from tasks.rlds.spec import ACTION_DIM, METADATA_TEXT_KEYS, STATE_DIM, RldsSpec, episode_files
+from tasks.rlds.tfrecord import write_record_file
 
 # --------------------------------------------------------------------------- features
 
@@ -265,23 +266,6 @@ def serialize_episodes(
     examples = bounded_map(read_episode, paths, workers=workers, args=(spec, png_level))
     for path, (eid, example) in zip(paths, examples, strict=True):
         yield path, eid, encode(example)
-
-
-def write_record_file(path: Path | str, serialized: bytes) -> None:
-    """One serialized example as a one-record TFRecord file, written under a temporary name and renamed.
-
-    TFRecord files are framed records back to back, so a shard is such files concatenated.
-    """
-    import tensorflow as tf
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        with tf.io.TFRecordWriter(str(tmp)) as writer:
-            writer.write(serialized)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def episode_order(episode_id: str) -> str:

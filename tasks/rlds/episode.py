@@ -62,7 +62,24 @@ def encode_png(rgb: np.ndarray, level: int) -> bytes:
     return buf.tobytes()
 
 
-def read_episode(path: Path | str, spec: RldsSpec, png_level: int | None = None) -> tuple[str, dict[str, Any]]:
+def export_frames(name: str, array: np.ndarray, spec: RldsSpec, png_level: int | None) -> list[Any] | None:
+    """Per-step RLDS values of one modality array as the HDF5 export writes it, or None if RLDS has no such image.
+
+    Cameras become PNG bytes at ``png_level`` (arrays when None), depth maps stay float32 arrays.
+    The export's writer hands these to :func:`read_episode` (``frames``), so the frames it has in
+    memory are not read back and decompressed from the file it just wrote.
+    """
+    if name in spec.camera_names:
+        frames = [resize_rgb(frame, spec.image_sizes[name]) for frame in array]
+        return frames if png_level is None else [encode_png(frame, png_level) for frame in frames]
+    if name in spec.depth_names:
+        return [resize_depth(frame, spec.image_sizes[name]) for frame in array]
+    return None
+
+
+def read_episode(
+    path: Path | str, spec: RldsSpec, png_level: int | None = None, frames: Mapping[str, list[Any]] | None = None
+) -> tuple[str, dict[str, Any]]:
     """One export episode as a TFDS example of the RLDS features (images and depth resized).
 
     Args:
@@ -70,6 +87,8 @@ def read_episode(path: Path | str, spec: RldsSpec, png_level: int | None = None)
         spec: the dataset spec (the episode must carry its modalities, in its mask order).
         png_level: when set, camera frames are returned PNG-encoded at this zlib level (0-9),
             which TFDS stores as they are; None returns arrays for TFDS to encode.
+        frames: image or depth name -> its per-step values from :func:`export_frames` (of the
+            arrays this file holds, with the same ``png_level``), used instead of reading them.
 
     Returns:
         ``(episode_id, example)``.
@@ -98,7 +117,9 @@ def read_episode(path: Path | str, spec: RldsSpec, png_level: int | None = None)
         missing = [n for n in (*spec.image_sizes, *spec.vector_dims, "state") if n not in obs]
         if missing:
             raise ValueError(f"{path}: /observations lacks {missing}")
+        frames = dict(frames or {})
         short = {n: obs[n].shape[0] for n in spec.image_sizes if obs[n].shape[0] != T}
+        short |= {n: len(v) for n, v in frames.items() if len(v) != T}
         if short:
             raise ValueError(f"{path}: images with a frame count other than T={T}: {short}")
         vectors = {n: np.asarray(obs[n][()], dtype=np.float32).reshape(T, -1) for n in spec.vector_dims}
@@ -123,9 +144,13 @@ def read_episode(path: Path | str, spec: RldsSpec, png_level: int | None = None)
             last = t == T - 1
             observation: dict[str, Any] = {}
             for cam in spec.camera_names:
+                if cam in frames:
+                    observation[cam] = frames[cam][t]
+                    continue
                 frame = resize_rgb(obs[cam][t], spec.image_sizes[cam])
                 observation[cam] = frame if png_level is None else encode_png(frame, png_level)
-            observation.update({d: resize_depth(obs[d][t], spec.image_sizes[d]) for d in spec.depth_names})
+            for d in spec.depth_names:
+                observation[d] = frames[d][t] if d in frames else resize_depth(obs[d][t], spec.image_sizes[d])
             observation.update({n: v[t] for n, v in vectors.items()})
             observation["state"] = state[t]
             observation["modality_mask"] = mask

@@ -1,0 +1,49 @@
+"""TFRecord files without tensorflow: the framing ``tf.io.TFRecordWriter`` writes, byte for byte.
+
+A TFRecord file is records back to back, each framed as::
+
+    uint64 length (little-endian) | uint32 masked CRC32C of the length | data | uint32 masked CRC32C of the data
+
+(``tensorflow/core/lib/io/record_writer.cc``; the mask is ``((crc >> 15) | (crc << 17)) + 0xa282ead8``).
+The export's worker processes frame their episodes' records with this and Google's CRC32C
+library, so tensorflow (~550 MB and ~5 s of import per process) never loads to write the RLDS
+export; a test pins the bytes against ``tf.io.TFRecordWriter``'s.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import uuid
+from pathlib import Path
+
+import google_crc32c
+
+_MASK_DELTA = 0xA282EAD8
+
+
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC32C of ``data``."""
+    crc = google_crc32c.value(data)
+    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+
+
+def frame(data: bytes) -> bytes:
+    """One record as TFRecord bytes (header, data, footer)."""
+    length = struct.pack("<Q", len(data))
+    return b"".join((length, struct.pack("<I", masked_crc32c(length)), data, struct.pack("<I", masked_crc32c(data))))
+
+
+def write_record_file(path: Path | str, serialized: bytes) -> None:
+    """One serialized example as a one-record TFRecord file, written under a temporary name and renamed.
+
+    TFRecord files are framed records back to back, so a shard is such files concatenated.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(frame(serialized))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
