@@ -256,7 +256,7 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
             tally.issue(key, what, framed if key in cameras else everywhere, batch)
             continue
         usable.add(key)
-        flat = x.reshape(x.shape[0], -1)
+        flat = x.reshape(x.shape[0], int(np.prod(x.shape[1:])))  # F may be 0: no framed step here
         if np.issubdtype(x.dtype, np.floating) and key not in nan_allowed:
             tally.issue(key, "has NaN/inf values", spread(key, ~np.isfinite(flat).all(axis=1)), batch)
         rec = recorded.get(key, everywhere)
@@ -266,7 +266,7 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
         if r.key not in usable:
             continue
         x = np.asarray(batch[r.key])
-        x = x.reshape(x.shape[0], -1)
+        x = x.reshape(x.shape[0], int(np.prod(x.shape[1:])))
         v = x if r.index is None else x[:, r.index : r.index + 1]
         rec = recorded.get(r.key, everywhere)
         rec = rec[framed] if r.key in cameras else rec

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate
 
 from tasks.targets import ACTION_HDF5_PATHS, STATE_KEY, Loader, Target
 from tasks.verify import (
@@ -97,21 +97,24 @@ def step_inputs(
     ep: Episode,
     f: h5py.File,
     s: int,
-    read: dict[str, np.ndarray],
+    read: dict[Any, Any],
     vectors: dict[str, np.ndarray] | None = None,
 ) -> dict:
     """Step ``s`` of an open episode file as one target's inputs.
 
-    ``read`` shares the step's frames between targets; ``vectors`` holds whole (T, d) vector arrays of
-    the episode, read once (a per-step h5py read costs more than the row). Frames are read and resized
-    only on the steps ``ep.frames`` picks, zeros elsewhere.
+    ``read`` shares the step's frames (and their resizes) between targets; ``vectors`` holds whole
+    (T, d) vector arrays of the episode, read once (a per-step h5py read costs more than the row).
+    Frames are read and resized only on the steps ``ep.frames`` picks; elsewhere a camera is None,
+    which :func:`collate_steps` leaves out of the batch (no zeros are made and stacked).
     """
     vectors = {} if vectors is None else vectors
 
-    def frame(path: str) -> np.ndarray:
-        if path not in read:
-            read[path] = f[path][s]
-        return read[path]
+    def frame(path: str, height: int, width: int) -> torch.Tensor:
+        if (path, height, width) not in read:
+            if path not in read:
+                read[path] = f[path][s]
+            read[path, height, width] = resize_image(read[path], height, width)
+        return read[path, height, width]
 
     def vector(path: str) -> np.ndarray:
         if path not in vectors:
@@ -121,15 +124,37 @@ def step_inputs(
     framed = not ep.frames or ep.frames[s]
     out: dict[str, Any] = {}
     for cam in t.cameras:
-        if cam.name in plan.absent or not framed:
+        if not framed:
+            out[cam.name] = None
+        elif cam.name in plan.absent:
             out[cam.name] = torch.zeros((cam.height, cam.width, 3), dtype=torch.uint8)
         else:
-            out[cam.name] = resize_image(frame(f"observations/{cam.name}"), cam.height, cam.width)
+            out[cam.name] = frame(f"observations/{cam.name}", cam.height, cam.width)
     for p in t.proprio:
         out[p.key] = torch.from_numpy(np.asarray(vector(f"observations/{p.key}"), dtype=np.float32))
     out[t.action.key] = torch.from_numpy(np.asarray(vector(ACTION_HDF5_PATHS[t.action.key]), np.float32))
     out[MASK] = torch.tensor(ep.mask, dtype=torch.bool)
     out[INSTRUCTION], out[EPISODE], out[STEP], out[FRAMES] = ep.instruction, ep.path.stem, s, framed
+    return out
+
+
+def collate_steps(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """A ``DataLoader`` ``collate_fn``: torch's default collation, cameras stacked on their framed steps only.
+
+    A camera is None on the steps whose frames are not read; its batch tensor is ``(F, h, w, 3)``
+    of the others (None when there are none). Nested dicts (one per target) are collated key by key.
+    """
+    first = items[0]
+    out: dict[str, Any] = {}
+    for key, value in first.items():
+        column = [item[key] for item in items]
+        if isinstance(value, Mapping):
+            out[key] = collate_steps(column)
+        elif value is None or any(v is None for v in column):
+            frames = [v for v in column if v is not None]
+            out[key] = torch.stack(frames) if frames else None
+        else:
+            out[key] = default_collate(column)
     return out
 
 
@@ -264,13 +289,19 @@ class TinyPolicy(nn.Module):
         return self.head(torch.cat(feats, dim=1))
 
 
-def _select(batch: dict[str, Any], picked: np.ndarray) -> dict[str, Any]:
-    """The rows ``picked`` of a collated batch (tensors indexed, lists of strings filtered)."""
-    which = torch.from_numpy(picked)
-    return {
-        k: v[which] if isinstance(v, torch.Tensor) else [x for x, p in zip(v, picked, strict=True) if p]
-        for k, v in batch.items()
-    }
+def _select(batch: dict[str, Any], picked: np.ndarray, cameras: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The rows ``picked`` of a collated batch (tensors indexed, lists of strings filtered).
+
+    A camera's rows are ``cameras[key]`` instead: its tensor holds the framed steps only.
+    """
+    out = {}
+    for k, v in batch.items():
+        which = cameras.get(k, picked)
+        if isinstance(v, torch.Tensor):
+            out[k] = v[torch.from_numpy(which)]
+        else:
+            out[k] = [x for x, p in zip(v, which, strict=True) if p]
+    return out
 
 
 def _numpy(batch: dict[str, Any]) -> dict[str, Any]:
@@ -278,20 +309,25 @@ def _numpy(batch: dict[str, Any]) -> dict[str, Any]:
 
 
 def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: dict[str, dict[str, Tally]]) -> None:
-    """One DataLoader batch of the target's inputs, checked episode by episode into ``states``."""
-    arrays = _numpy(batch)
+    """One DataLoader batch of the target's inputs, checked episode by episode into ``states``.
+
+    The batch's cameras hold its framed steps only (:func:`collate_steps`), in step order.
+    """
     cams = [c.name for c in t.cameras]
+    framed = np.asarray(batch[FRAMES], dtype=bool)
+    empty = {c.name: torch.zeros((0, c.height, c.width, 3), dtype=torch.uint8) for c in t.cameras}
+    batch = {**batch, **{k: v for k, v in empty.items() if batch[k] is None}}  # no framed step in this batch
+    arrays = _numpy(batch)
     episodes = arrays[EPISODE]
     for eid in dict.fromkeys(episodes.tolist()):
         here = episodes == eid
-        part = {k: v[here] for k, v in arrays.items()}
-        picked = part[FRAMES]
-        part |= {c: part[c][picked] for c in cams}  # the loader's zeros on the other steps
+        rows_here = here[framed]  # which of the batch's camera rows are this episode's
+        part = {k: v[rows_here] if k in cams else v[here] for k, v in arrays.items()}
         tally = states[eid][t.name]
         check_batch(tally, part)
-        if picked.any():
-            sub = _select(batch, here & arrays[FRAMES])
-            check_forward(tally, policy(sub).numpy(), rows(part, picked, cams))
+        if part[FRAMES].any():
+            sub = _select(batch, here & framed, {c: rows_here for c in cams})
+            check_forward(tally, policy(sub).numpy(), rows(part, part[FRAMES], cams))
 
 
 def verify_hdf5(
@@ -361,7 +397,9 @@ def verify_hdf5(
         groups.setdefault(tuple((str(e.path), e.steps) for e in member[2]), []).append(member)
     for members in groups.values():
         data = SharedSteps(members)
-        loader = DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+        loader = DataLoader(
+            data, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_steps
+        )
         policies = {t.name: TinyPolicy(t).eval() for t, _, _ in members}
         try:
             with torch.no_grad():

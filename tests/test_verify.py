@@ -208,6 +208,17 @@ def test_frame_stride_one_decodes_every_step(export, rlds_dir, targets, loader):
     assert {r["frame_steps"] for r in by.values()} == {STEPS}
 
 
+@pytest.mark.parametrize("batch_size", [1, 3, 64])
+def test_torch_batches_with_few_or_no_framed_steps_give_the_same_result(export, targets, results, batch_size):
+    """Cameras are collated on the framed steps only: batches of one step, batches that hold no framed step
+    (stride 4, batch 1 or 3) and batches spanning episodes (64) all give the result of the default pass."""
+    from tasks.verify_torch import verify_hdf5 as torch_verify
+
+    res = torch_verify(export, targets, batch_size=batch_size)
+    assert res["targets"] == [r for r in results["targets"] if r["loader"] == "hdf5"]
+    assert {r["frame_steps"] for r in res["targets"]} == {FRAMED}
+
+
 def test_resize_tf_and_torch_agree_and_keep_native_size():
     from tasks.verify_rlds import resize_uint8
     from tasks.verify_torch import resize_image
