@@ -70,6 +70,7 @@ export:
     relative_accuracy: 0.005           # quantiles within 0.5% of the true value (DDSketch)
   png_compression: 3                   # zlib level of the RLDS export's PNG frames (lossless at any level)
   depth_zlib_level: 3                  # zlib level of its float32 depth tensors (TFDS's default 6: 2x the time)
+  rlds_shards: episode                 # one RLDS shard per episode, linked to its cached record (tfds: TFDS's count, copied)
   hdf5_layouts: [contract]             # add robomimic and/or act for those loaders
   act_pad_to: null                     # ACT layout: pad to this many steps (null: the longest episode)
   targets: [rt2, octo, openvla, diffusion_policy]   # conf/targets/*.yaml checked by the verify stage

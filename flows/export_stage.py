@@ -306,10 +306,10 @@ def encode_record(job: dict[str, Any]) -> bool:
     return run_cached(StageCache(Path(job["cache_root"])), Stage.EXPORT_RLDS_EPISODE.value, job["key"], compute)[1]
 
 
-def _assemble(data_dir: Path, spec: Any, records: dict[str, dict[str, Path]]) -> Path:
+def _assemble(data_dir: Path, spec: Any, records: dict[str, dict[str, Path]], per_episode: bool) -> Path:
     from tasks.rlds import builder  # tensorflow_datasets (not tensorflow) loads only here
 
-    return builder.assemble(data_dir, spec, records)
+    return builder.assemble(data_dir, spec, records, per_episode=per_episode)
 
 
 def export_rlds(
@@ -344,7 +344,7 @@ def export_rlds(
     jobs = _rlds_jobs(staging, ctx, spec, hdf5_keys)
     inputs = {"episodes": [f"{j['split']}/{j['episode_id']}/{j['key']}" for j in jobs], "dataset": dataset,
               "version": version, "spec": ctx.spec_sha256}  # fmt: skip
-    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, {}, inputs)
+    key = stage_key(Stage.EXPORT_RLDS.value, RLDS_STAGE_VERSION, ctx.cfg.slice("export.rlds_shards"), inputs)
     stage = Stage.EXPORT_RLDS_EPISODE.value
     missing = [{**j, "cache_root": str(ctx.cache.root)} for j in jobs if ctx.cache.lookup(stage, j["key"]) is None]
     encoded = made["encoded"] + sum(
@@ -357,7 +357,7 @@ def export_rlds(
         for j in jobs:
             records.setdefault(j["split"], {})[j["episode_id"]] = ctx.cache.dir(stage, j["key"]) / RLDS_RECORD
         # isolated: tensorflow_datasets' modules stay out of the long-lived build process
-        args = (d, spec, records)
+        args = (d, spec, records, ctx.cfg.export.rlds_shards == "episode")
         out = in_subprocess(_assemble, *args) if ctx.cfg.runner.isolate else _assemble(*args)
         files = sorted(p.relative_to(d).as_posix() for p in out.rglob("*") if p.is_file())
         return {f"file:{i}": f for i, f in enumerate(files)}, {"files": files}

@@ -149,6 +149,12 @@ class ExportConfig(_Strict):
     depth_zlib_level: int = Field(
         3, ge=1, le=9, description="zlib level of the RLDS export's depth tensors (TFDS's own is 6: twice the time)"
     )
+    rlds_shards: Literal["episode", "tfds"] = Field(
+        "episode",
+        description="RLDS shards: episode (one per episode, hard links to the cached records: nothing is copied and "
+        "versions share the files of unchanged episodes) or tfds (as many as TFDS's writer makes, 64 MiB-1 GiB each, "
+        "the records concatenated: a copy of the dataset per version)",
+    )
     hdf5_layouts: tuple[Literal["contract", "robomimic", "act"], ...] = Field(
         ("contract",), description="HDF5 layouts: contract (always), robomimic, act (ALOHA)"
     )

@@ -129,6 +129,14 @@ def test_nightly_with_new_episodes_computes_only_them_and_publishes_the_next_ver
     stages = rep["stages"]
     assert fresh and stages["export_hdf5"]["computed"] == fresh == stages["export_rlds"]["episodes_encoded"]
     assert rep["stages"]["verify"]["episodes_read"] == {"hdf5": fresh, "rlds": fresh}
+    # one RLDS shard per episode, each a hard link to its cached record: the old episodes' bytes are not copied
+    shards = {
+        v: sorted((_export(out, v) / "rlds" / "databuild_demo" / v).glob("*.tfrecord-*")) for v in ("0.1.0", "0.1.1")
+    }
+    records = [p for p in (out / "cache" / "export_rlds_episode").rglob("episode.tfrecord")]
+    assert len(shards["0.1.1"]) == len([e for e in rep["episodes"] if e["split"]]) == len(shards["0.1.0"]) + fresh
+    assert all(any(os.path.samefile(s, r) for r in records) for s in shards["0.1.1"])
+    assert {file_digest(s) for s in shards["0.1.0"]} < {file_digest(s) for s in shards["0.1.1"]}
 
 
 def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: dict, tmp_path: Path):
@@ -171,6 +179,7 @@ def test_calibration_fix_reruns_its_rig_from_raw_and_says_why(sim: Path, base: d
         if e["episode_id"] in rig_a:
             assert align["why"] == ["calibration changed: clock_offsets.rgb_primary"]
             assert e["calibration"]["revision"] == data["revision"]
+
     # the old export names revision 1 for every episode; the new one names revision 2 for rig-a's
     def revisions(version: str) -> dict[str, int]:
         doc = json.loads((_export(out, version) / "report.json").read_text())

@@ -584,3 +584,27 @@ def test_writing_records_never_loads_tensorflow(export, tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     assert run.stdout.strip().splitlines()[-1] == "['tensorflow_datasets']"
     assert len(list(tmp_path.glob("*.tfrecord"))) == 3
+
+
+def test_per_episode_shards_link_every_record(export, built, tmp_path):
+    """One shard per episode, each the very file of its record (nothing copied), in hash-of-id order, with
+    TFDS's names and shard lengths; it reads back as the concatenated layout does."""
+    root, _ = export
+    spec = replace(built["spec"], name="databuild_linked")
+    records: dict[str, dict[str, Path]] = {}
+    for split, paths in episode_files(root).items():
+        for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
+            write_record_file(tmp_path / f"{eid}.tfrecord", data)
+            records.setdefault(split, {})[eid] = tmp_path / f"{eid}.tfrecord"
+    ds_dir = assemble(tmp_path / "tfds", spec, records, per_episode=True)
+    order = sorted(records["train"], key=episode_order)
+    shards = sorted(ds_dir.glob("databuild_linked-train.tfrecord-*"))
+    assert [p.name for p in shards] == [f"databuild_linked-train.tfrecord-{i:05d}-of-00003" for i in range(3)]
+    assert [os.path.samefile(s, records["train"][e]) for s, e in zip(shards, order, strict=True)] == [True] * 3
+    info = tfds.builder_from_directory(str(ds_dir)).info
+    assert info.splits["train"].shard_lengths == [1, 1, 1] and info.splits["val"].shard_lengths == [1]
+    assert list(_episodes(ds_dir, "train")) == order
+    concatenated = assemble(tmp_path / "concat", spec, records)
+    _same_episodes(_episodes(ds_dir, "train"), _episodes(concatenated, "train"))
+    with pytest.raises(ValueError, match="exclude each other"):
+        assemble(tmp_path / "x", spec, records, per_episode=True, num_shards=2)

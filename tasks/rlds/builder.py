@@ -317,12 +317,14 @@ def assemble(
     *,
     num_shards: int | None = None,
     overwrite: bool = False,
+    per_episode: bool = False,
 ) -> Path:
     """The TFDS dataset ``<data_dir>/<name>/<version>/`` from one-record files; it appears complete or not at all.
 
     Each split's records are ordered by a hash of the episode id and split into as many shards as
     TFDS's own writer would make (:func:`shard_ranges`; ``<name>-<split>.tfrecord-NNNNN-of-MMMMM``,
-    TFDS's names). ``dataset_info.json``,
+    TFDS's names), or with ``per_episode`` one shard per episode, each a hard link to its record
+    (nothing is copied; two versions share the files of the episodes they share). ``dataset_info.json``,
     ``features.json`` and ``metadata.json`` are TFDS's own, from the builder's ``DatasetInfo`` with
     the split infos set. An existing dataset of the same name and version is kept unless ``overwrite``.
 
@@ -332,6 +334,7 @@ def assemble(
         records: split -> episode id -> its one-record TFRecord file (:func:`write_record_file`).
         num_shards: shards per split, instead of TFDS's count (each split needs that many episodes).
         overwrite: replace an existing dataset of this name and version.
+        per_episode: one shard per episode (``num_shards`` must be None).
 
     Returns:
         The dataset directory.
@@ -345,6 +348,8 @@ def assemble(
     splits = {s: dict(r) for s, r in records.items() if r}
     if not splits:
         raise FileNotFoundError("no episode records to assemble")
+    if per_episode and num_shards is not None:
+        raise ValueError("per_episode shards and num_shards exclude each other")
     _check_shards({s: len(r) for s, r in splits.items()}, num_shards)
     final = Path(data_dir) / spec.name / spec.version
     if (final / "dataset_info.json").is_file() and not overwrite:
@@ -357,7 +362,7 @@ def assemble(
         for split, by_id in splits.items():
             ids = sorted(by_id, key=episode_order)
             sizes = [by_id[e].stat().st_size for e in ids]
-            ranges = shard_ranges(sizes, num_shards)
+            ranges = [(i, i + 1) for i in range(len(ids))] if per_episode else shard_ranges(sizes, num_shards)
             template = naming.ShardedFileTemplate(
                 data_dir=final, template=_TEMPLATE, dataset_name=spec.name, split=split, filetype_suffix="tfrecord"
             )
