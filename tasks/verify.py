@@ -206,6 +206,16 @@ class Tally:
         }
 
 
+def _dtype_bounds(dtype: np.dtype) -> tuple[float, float]:
+    """The least and greatest value an array of ``dtype`` can hold (infinite for floats)."""
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return float(info.min), float(info.max)
+    if dtype == np.bool_:
+        return 0.0, 1.0
+    return -np.inf, np.inf
+
+
 def _where(rows_: np.ndarray, flat: np.ndarray, test: Any) -> np.ndarray:
     """(B,) bool: ``test(flat[row], axis=1)`` on the rows ``rows_`` only (False elsewhere); frames are big."""
     out = np.zeros(rows_.shape[0], dtype=bool)
@@ -271,10 +281,11 @@ def check_batch(tally: Tally, batch: Mapping[str, Any]) -> None:
         rec = recorded.get(r.key, everywhere)
         rec = rec[framed] if r.key in cameras else rec
         part = "" if r.index is None else f"[{r.index}]"
-        if r.min is not None:
+        lowest, highest = _dtype_bounds(v.dtype)
+        if r.min is not None and r.min > lowest:  # else no value of this dtype is below (uint8 against 0)
             below = _where(rec, v, lambda a, axis, lo=r.min: (a < lo).any(axis=axis))
             tally.issue(f"{r.key}{part}", f"has values below {r.min}", spread(r.key, below), batch)
-        if r.max is not None:
+        if r.max is not None and r.max < highest:
             above = _where(rec, v, lambda a, axis, hi=r.max: (a > hi).any(axis=axis))
             tally.issue(f"{r.key}{part}", f"has values above {r.max}", spread(r.key, above), batch)
         if r.quat_norm is not None:

@@ -330,6 +330,28 @@ def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: d
             check_forward(tally, policy(sub).numpy(), rows(part, part[FRAMES], cams))
 
 
+def _read_groups(
+    groups: Mapping[Any, list[tuple[Target, Plan, list[Episode]]]],
+    batch_size: int,
+    num_workers: int,
+    states: dict[str, dict[str, Tally]],
+) -> None:
+    """One DataLoader pass per group of targets that read the same episodes, checked into ``states``."""
+    for members in groups.values():
+        data = SharedSteps(members)
+        loader = DataLoader(
+            data, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_steps
+        )
+        policies = {t.name: TinyPolicy(t).eval() for t, _, _ in members}
+        try:
+            with torch.no_grad():
+                for batch in loader:
+                    for t, _, _ in members:
+                        _check_steps(t, batch[t.name], policies[t.name], states)
+        finally:
+            data.close()
+
+
 def verify_hdf5(
     export_dir: Path,
     targets: Sequence[Target],
@@ -395,19 +417,7 @@ def verify_hdf5(
     groups: dict[tuple[tuple[str, int], ...], list[tuple[Target, Plan, list[Episode]]]] = {}
     for member in active:
         groups.setdefault(tuple((str(e.path), e.steps) for e in member[2]), []).append(member)
-    for members in groups.values():
-        data = SharedSteps(members)
-        loader = DataLoader(
-            data, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_steps
-        )
-        policies = {t.name: TinyPolicy(t).eval() for t, _, _ in members}
-        try:
-            with torch.no_grad():
-                for batch in loader:
-                    for t, _, _ in members:
-                        _check_steps(t, batch[t.name], policies[t.name], states)
-        finally:
-            data.close()
+    _read_groups(groups, batch_size, num_workers, states)
     for _, path in chosen:  # every episode's findings, in read order
         for name, tally in tallies.items():
             if tally.plan.problems:

@@ -233,6 +233,38 @@ def test_resize_tf_and_torch_agree_and_keep_native_size():
     np.testing.assert_array_equal(resize_uint8(img, 32, 40).numpy(), img)
 
 
+def test_camera_ranges_the_dtype_already_bounds_are_not_scanned_but_others_are(targets):
+    """0..255 on uint8 frames cannot fail (the check is skipped: frames are the bulk of a batch); a narrower
+    range on them, and any range on floats, is still checked."""
+    from tasks.targets import RangeCheck
+    from tasks.verify import Plan, Tally, _dtype_bounds, check_batch
+
+    assert _dtype_bounds(np.dtype(np.uint8)) == (0.0, 255.0)
+    assert _dtype_bounds(np.dtype(np.float32)) == (-np.inf, np.inf)
+    rt2 = next(t for t in targets if t.name == "rt2")
+    assert [(r.key, r.min, r.max) for r in rt2.ranges if r.key == "rgb_primary"] == [("rgb_primary", 0, 255)]
+    frames = np.full((2, 256, 320, 3), 3, np.uint8)
+    frames[1, 0, 0, 0] = 250
+    batch = {
+        "rgb_primary": frames,
+        "action": np.zeros((2, 7), np.float32),
+        "_mask": np.ones((2, 1), bool),
+        "_instruction": np.array(["pick", "pick"], dtype=object),
+        "_episode": np.array(["e", "e"], dtype=object),
+        "_step": np.array([0, 1]),
+    }
+    tally = Tally(rt2, "hdf5", Plan((), {"rgb_primary": 0}, ()))
+    check_batch(tally, batch)
+    assert tally.result()["problems"] == []
+    narrow = rt2.model_copy(update={"ranges": [RangeCheck(key="rgb_primary", min=5, max=240)]})
+    tally = Tally(narrow, "hdf5", Plan((), {"rgb_primary": 0}, ()))
+    check_batch(tally, batch)
+    assert tally.result()["problems"] == [
+        "rt2: 'rgb_primary' has values below 5.0 in 2 step(s), first at episode e step 0",
+        "rt2: 'rgb_primary' has values above 240.0 in 1 step(s), first at episode e step 1",
+    ]
+
+
 def test_check_batch_reports_wrong_shape_dtype_and_empty_instruction(targets):
     from tasks.verify import Plan, Tally, check_batch
 
