@@ -84,4 +84,4 @@ runner:
   max_workers: 2                 # task runs at once; also the export's and RLDS writer's worker processes
   episodes_per_task: auto        # episodes per task run through every per-episode stage; auto: ~4 task runs per worker
   min_free_mb: 1024              # stop the build (nothing published) when the output filesystem has less free
-  isolate: true                  # RLDS writer and verify loaders in their own processes (TF/torch leave with them)
+  isolate: true                  # RLDS assembly and verify loaders in their own processes (TFDS/TF/torch leave with them)

@@ -211,8 +211,9 @@ class RunnerConfig(_Strict):
     )
     isolate: bool = Field(
         True,
-        description="the RLDS writer and the verify loaders in processes of their own, so tensorflow and torch "
-        "never load into the build process; false runs them in it (one interpreter serving many small builds)",
+        description="the RLDS assembly and the verify loaders in processes of their own, so tensorflow_datasets, "
+        "tensorflow and torch never load into the build process; false runs them in it (one interpreter serving "
+        "many small builds)",
     )
 
 
