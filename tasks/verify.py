@@ -377,7 +377,7 @@ def verify_export(
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
         workers: 2 runs the two loaders side by side, each in a process of its own; 1 runs them one
-            after the other, each in a process of its own (peak memory: one loader's, ~1.3 GB for
+            after the other, each in a process of its own (peak memory: one loader's, ~1 GB for
             tensorflow's); 0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
             every step's vectors, mask and language are checked either way.
