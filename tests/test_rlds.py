@@ -452,17 +452,23 @@ def test_shard_ranges_follow_tfds_own_writer():
     assert shard_ranges([1] * 7, num_shards=3) == [(0, 2), (2, 5), (5, 7)]
 
 
+def _record_files(root: Path, spec: RldsSpec, dest: Path) -> dict[str, dict[str, Path]]:
+    """split -> episode id -> its one-record TFRecord file in ``dest``, for every episode of the export."""
+    records: dict[str, dict[str, Path]] = {}
+    for split, paths in episode_files(root).items():
+        for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
+            write_record_file(dest / f"{eid}.tfrecord", data)
+            records.setdefault(split, {})[eid] = dest / f"{eid}.tfrecord"
+    return records
+
+
 def test_assembly_orders_by_hash_links_lone_records_and_is_atomic(export, built, tmp_path):
     """Records in hash-of-id order, concatenated byte for byte into the shards; a shard of one record is that
     record's file (a hard link, no copy); an existing version is kept unless overwritten, and no temporary
     is left behind."""
     root, _ = export
     spec = replace(built["spec"], name="databuild_assembled")
-    records: dict[str, dict[str, Path]] = {}
-    for split, paths in episode_files(root).items():
-        for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
-            write_record_file(tmp_path / f"{eid}.tfrecord", data)
-            records.setdefault(split, {})[eid] = tmp_path / f"{eid}.tfrecord"
+    records = _record_files(root, spec, tmp_path)
     order = sorted(records["train"], key=episode_order)
     data_dir = tmp_path / "tfds"
     ds_dir = assemble(data_dir, spec, records)
@@ -591,11 +597,7 @@ def test_per_episode_shards_link_every_record(export, built, tmp_path):
     TFDS's names and shard lengths; it reads back as the concatenated layout does."""
     root, _ = export
     spec = replace(built["spec"], name="databuild_linked")
-    records: dict[str, dict[str, Path]] = {}
-    for split, paths in episode_files(root).items():
-        for _, eid, data in serialize_episodes(paths, spec, png_level=3, zlib_level=3):
-            write_record_file(tmp_path / f"{eid}.tfrecord", data)
-            records.setdefault(split, {})[eid] = tmp_path / f"{eid}.tfrecord"
+    records = _record_files(root, spec, tmp_path)
     ds_dir = assemble(tmp_path / "tfds", spec, records, per_episode=True)
     order = sorted(records["train"], key=episode_order)
     shards = sorted(ds_dir.glob("databuild_linked-train.tfrecord-*"))
