@@ -19,6 +19,7 @@ from typing import Any
 import h5py
 import imageio.v3 as iio
 import numpy as np
+from PIL import Image
 
 from tasks.atomic import atomic_path
 from tasks.episode import RawEpisode, Stream
@@ -54,12 +55,30 @@ def _py(value: Any) -> Any:
     return value
 
 
+#: Pillow modes whose pixels imageio returns as they are (no palette, bit-depth or orientation transform).
+_PLAIN_MODES = ("RGB", "L", "I;16")
+
+
+def decode_frame(data: bytes, encoding: Encoding) -> np.ndarray:
+    """One PNG/JPEG frame as imageio reads it (``imageio.v3.imread``, its Pillow plugin's defaults).
+
+    RGB, grey and 16-bit grey images go straight from Pillow to numpy: imageio does the same for
+    them, but its plugin's set-up costs ~0.2 ms a frame, as much as decoding a small frame. Any
+    other mode goes through imageio itself.
+    """
+    with Image.open(io.BytesIO(data)) as im:
+        if im.mode in _PLAIN_MODES:
+            im.load()
+            return np.asarray(im)
+    return iio.imread(io.BytesIO(data), extension=f".{encoding.value}")
+
+
 def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) -> np.ndarray:
     """Decode a (N,) array of PNG/JPEG byte blobs into (N, H, W, C) uint8."""
     frames = []
     for i, blob in enumerate(blobs):
         try:
-            img = iio.imread(io.BytesIO(np.asarray(blob, dtype=np.uint8).tobytes()), extension=f".{encoding.value}")
+            img = decode_frame(np.asarray(blob, dtype=np.uint8).tobytes(), encoding)
         except Exception as exc:  # noqa: BLE001 - any decoder failure is the same defect to the user
             raise RawEpisodeError(
                 path, Check.READABLE, [f"{key}[{i}]: cannot decode {encoding.value} frame ({exc}); re-export it"]

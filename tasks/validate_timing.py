@@ -151,7 +151,7 @@ def check_sample_count(timings: Mapping[str, StreamTiming], cfg: ValidationConfi
     for name, t in timings.items():
         if t.rate_hz is None or t.clean_ns.size == 0:
             continue
-        span_ns = int(t.clean_ns[-1] - t.clean_ns[0])
+        span_ns = int(t.clean_ns[-1]) - int(t.clean_ns[0])  # Python ints: extreme int64 stamps do not wrap
         expected = span_ns / period_ns(t.rate_hz) + 1.0
         drop = max(0.0, 1.0 - t.clean_ns.size / expected)
         drops[name], expected_counts[name] = drop, expected

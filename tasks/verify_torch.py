@@ -84,11 +84,22 @@ class Episode:
 
 def resize_image(image: np.ndarray, height: int, width: int) -> torch.Tensor:
     """(H, W, 3) uint8 -> (height, width, 3) uint8 tensor; bilinear with antialias, as a model-side resize."""
-    x = torch.from_numpy(np.ascontiguousarray(image))
-    if tuple(x.shape[:2]) == (height, width):
-        return x
-    y = F.interpolate(x.permute(2, 0, 1)[None].float(), (height, width), mode="bilinear", antialias=True)
-    return y[0].round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).contiguous()
+    return resize_batch(torch.from_numpy(np.ascontiguousarray(image))[None], height, width)[0]
+
+
+def resize_batch(frames: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(F, H, W, 3) uint8 -> (F, height, width, 3) uint8: bilinear with antialias, on the batch at once.
+
+    Torch's uint8 kernel (the one torchvision's ``resize`` uses) on a channels-last view of the
+    frames: no float copy of the batch; it rounds each pixel as a float resize would within 1.
+    Frames already at the size pass through as they are.
+    """
+    if tuple(frames.shape[1:3]) == (height, width):
+        return frames
+    if frames.shape[0] == 0:
+        return torch.zeros((0, height, width, 3), dtype=torch.uint8)
+    y = F.interpolate(frames.permute(0, 3, 1, 2), (height, width), mode="bilinear", antialias=True)
+    return y.permute(0, 2, 3, 1).contiguous()
 
 
 def step_inputs(
@@ -100,21 +111,20 @@ def step_inputs(
     read: dict[Any, Any],
     vectors: dict[str, np.ndarray] | None = None,
 ) -> dict:
-    """Step ``s`` of an open episode file as one target's inputs.
+    """Step ``s`` of an open episode file as one target's inputs, cameras at the file's size.
 
-    ``read`` shares the step's frames (and their resizes) between targets; ``vectors`` holds whole
-    (T, d) vector arrays of the episode, read once (a per-step h5py read costs more than the row).
-    Frames are read and resized only on the steps ``ep.frames`` picks; elsewhere a camera is None,
-    which :func:`collate_steps` leaves out of the batch (no zeros are made and stacked).
+    ``read`` shares the step's frames between targets; ``vectors`` holds whole (T, d) vector
+    arrays of the episode, read once (a per-step h5py read costs more than the row). Frames are
+    read only on the steps ``ep.frames`` picks; elsewhere a camera is None, which
+    :func:`collate_steps` leaves out of the batch (no zeros are made and stacked). The batch's
+    frames are resized to the target's sizes after collation (:func:`resize_cameras`).
     """
     vectors = {} if vectors is None else vectors
 
-    def frame(path: str, height: int, width: int) -> torch.Tensor:
-        if (path, height, width) not in read:
-            if path not in read:
-                read[path] = f[path][s]
-            read[path, height, width] = resize_image(read[path], height, width)
-        return read[path, height, width]
+    def frame(path: str) -> torch.Tensor:
+        if path not in read:
+            read[path] = torch.from_numpy(f[path][s])
+        return read[path]
 
     def vector(path: str) -> np.ndarray:
         if path not in vectors:
@@ -129,7 +139,7 @@ def step_inputs(
         elif cam.name in plan.absent:
             out[cam.name] = torch.zeros((cam.height, cam.width, 3), dtype=torch.uint8)
         else:
-            out[cam.name] = frame(f"observations/{cam.name}", cam.height, cam.width)
+            out[cam.name] = frame(f"observations/{cam.name}")
     for p in t.proprio:
         out[p.key] = torch.from_numpy(np.asarray(vector(f"observations/{p.key}"), dtype=np.float32))
     out[t.action.key] = torch.from_numpy(np.asarray(vector(ACTION_HDF5_PATHS[t.action.key]), np.float32))
@@ -283,24 +293,29 @@ class TinyPolicy(nn.Module):
             m = mask[:, col[p.key], None] if p.key != STATE_KEY else 1.0
             feats.append(torch.tanh(self.props[p.key](batch[p.key])) * m)
         if self.lang is not None:
-            codes = [torch.tensor(list(s.encode("utf-8")), dtype=torch.long) for s in batch[INSTRUCTION]]
+            texts = list(batch[INSTRUCTION])  # a batch holds few distinct instructions: each encoded once
+            byte_codes = {s: np.frombuffer(s.encode("utf-8"), dtype=np.uint8) for s in dict.fromkeys(texts)}
+            codes = [byte_codes[s] for s in texts]
             offsets = torch.tensor([0, *np.cumsum([len(c) for c in codes])[:-1].tolist()], dtype=torch.long)
-            feats.append(self.lang(torch.cat(codes), offsets))
+            flat = np.concatenate(codes) if codes else np.zeros(0, np.uint8)
+            feats.append(self.lang(torch.from_numpy(flat.astype(np.int64)), offsets))
         return self.head(torch.cat(feats, dim=1))
 
 
-def _select(batch: dict[str, Any], picked: np.ndarray, cameras: dict[str, np.ndarray]) -> dict[str, Any]:
+def _select(batch: dict[str, Any], picked: np.ndarray, cameras: Sequence[str]) -> dict[str, Any]:
     """The rows ``picked`` of a collated batch (tensors indexed, lists of strings filtered).
 
-    A camera's rows are ``cameras[key]`` instead: its tensor holds the framed steps only.
+    The ``cameras`` are kept as they are: their tensors hold the picked (framed) steps only.
     """
     out = {}
+    index = torch.from_numpy(picked)
     for k, v in batch.items():
-        which = cameras.get(k, picked)
-        if isinstance(v, torch.Tensor):
-            out[k] = v[torch.from_numpy(which)]
+        if k in cameras:
+            out[k] = v
+        elif isinstance(v, torch.Tensor):
+            out[k] = v[index]
         else:
-            out[k] = [x for x, p in zip(v, which, strict=True) if p]
+            out[k] = [x for x, p in zip(v, picked, strict=True) if p]
     return out
 
 
@@ -308,17 +323,38 @@ def _numpy(batch: dict[str, Any]) -> dict[str, Any]:
     return {k: v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=object) for k, v in batch.items()}
 
 
-def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: dict[str, dict[str, Tally]]) -> None:
-    """One DataLoader batch of the target's inputs, checked episode by episode into ``states``.
+def resize_cameras(t: Target, batch: dict[str, Any], memo: dict[tuple[str, int, int], torch.Tensor]) -> dict[str, Any]:
+    """The collated batch with each of the target's cameras resized to its input size, batch-wise.
 
-    The batch's cameras hold its framed steps only (:func:`collate_steps`), in step order.
+    ``memo`` shares the resizes of one DataLoader batch between the targets that read it (their
+    cameras are the same frames of the same steps); a camera with no framed step becomes
+    ``(0, h, w, 3)``.
+    """
+    out = dict(batch)
+    for c in t.cameras:
+        frames = batch[c.name]
+        if frames is None:
+            out[c.name] = torch.zeros((0, c.height, c.width, 3), dtype=torch.uint8)
+            continue
+        key = (c.name, c.height, c.width)
+        if key not in memo:
+            memo[key] = resize_batch(frames, c.height, c.width)
+        out[c.name] = memo[key]
+    return out
+
+
+def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: dict[str, dict[str, Tally]]) -> None:
+    """One DataLoader batch of the target's inputs (cameras resized), checked episode by episode into ``states``.
+
+    The batch's cameras hold its framed steps only (:func:`collate_steps`), in step order. The tiny
+    policy runs once on all of the batch's framed steps (each row's output depends on its row only).
     """
     cams = [c.name for c in t.cameras]
     framed = np.asarray(batch[FRAMES], dtype=bool)
-    empty = {c.name: torch.zeros((0, c.height, c.width, 3), dtype=torch.uint8) for c in t.cameras}
-    batch = {**batch, **{k: v for k, v in empty.items() if batch[k] is None}}  # no framed step in this batch
     arrays = _numpy(batch)
     episodes = arrays[EPISODE]
+    out_rows = np.flatnonzero(framed)  # the batch row of each output row of the policy
+    out = policy(_select(batch, framed, cams)).numpy() if framed.any() else None
     for eid in dict.fromkeys(episodes.tolist()):
         here = episodes == eid
         rows_here = here[framed]  # which of the batch's camera rows are this episode's
@@ -326,8 +362,7 @@ def _check_steps(t: Target, batch: dict[str, Any], policy: TinyPolicy, states: d
         tally = states[eid][t.name]
         check_batch(tally, part)
         if part[FRAMES].any():
-            sub = _select(batch, here & framed, {c: rows_here for c in cams})
-            check_forward(tally, policy(sub).numpy(), rows(part, part[FRAMES], cams))
+            check_forward(tally, out[here[out_rows]], rows(part, part[FRAMES], cams))
 
 
 def _read_groups(
@@ -346,8 +381,9 @@ def _read_groups(
         try:
             with torch.no_grad():
                 for batch in loader:
+                    memo: dict[tuple[str, int, int], torch.Tensor] = {}
                     for t, _, _ in members:
-                        _check_steps(t, batch[t.name], policies[t.name], states)
+                        _check_steps(t, resize_cameras(t, batch[t.name], memo), policies[t.name], states)
         finally:
             data.close()
 

@@ -340,3 +340,43 @@ def test_corrupt_variable_length_datatype_is_an_error_not_a_segfault(tmp_path: P
     lines = run.stdout.splitlines()
     assert len(lines) == len(found)
     assert all(line.endswith("has a corrupt datatype; re-copy it from the rig") for line in lines), lines
+
+
+@pytest.mark.parametrize(
+    ("mode", "extension"),
+    [
+        ("RGB", ".jpeg"),
+        ("RGB", ".png"),
+        ("L", ".png"),
+        ("I;16", ".png"),
+        ("P", ".png"),
+        ("RGBA", ".png"),
+        ("L", ".jpeg"),
+    ],
+)
+def test_decode_frame_reads_every_mode_as_imageio_does(mode, extension):
+    """The direct Pillow path (RGB, grey, 16-bit grey) and the imageio path (palette, alpha) give
+    imageio's own array: same dtype, shape and pixels."""
+    import io
+
+    import imageio.v3 as iio
+    from PIL import Image
+
+    from tasks.raw_format import decode_frame
+    from tasks.vocab import Encoding
+
+    rng = np.random.default_rng(7)
+    if mode == "I;16":
+        image = Image.fromarray(rng.integers(0, 65535, (12, 20), dtype=np.uint16))
+    elif mode == "P":
+        image = Image.fromarray(rng.integers(0, 255, (12, 20, 3), dtype=np.uint8)).convert("P")
+    else:
+        bands = {"RGB": 3, "RGBA": 4, "L": 1}[mode]
+        image = Image.fromarray(rng.integers(0, 255, (12, 20, bands), dtype=np.uint8).squeeze(), mode=mode)
+    buf = io.BytesIO()
+    image.save(buf, format=extension[1:].upper())
+    data = buf.getvalue()
+    expected = iio.imread(io.BytesIO(data), extension=extension)
+    got = decode_frame(data, Encoding(extension[1:]))
+    assert got.dtype == expected.dtype and got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)

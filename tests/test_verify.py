@@ -481,3 +481,57 @@ def test_episodes_verified_before_are_not_read_and_merge_to_the_full_result(expo
     # findings missing for a target count as unknown: the episode is read again
     partial = {"ep_d": {k: v for k, v in states["ep_d"].items() if k != "octo"}}
     assert "ep_d" in run(known=partial)["episodes"]
+
+
+def test_batch_resize_equals_frame_by_frame_and_tf_enlargement_takes_the_plain_kernel():
+    """torch: one batched uint8 resize gives each frame's own resize; tf: an enlargement on both axes
+    (the plain bilinear kernel) gives what the antialiased kernel gives, a reduction still antialiases."""
+    import tensorflow as tf
+    import torch
+
+    from tasks.verify_rlds import resize_uint8
+    from tasks.verify_torch import resize_batch, resize_image
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (5, 48, 64, 3), dtype=np.uint8)
+    batch = resize_batch(torch.from_numpy(frames), 40, 80).numpy()
+    assert batch.shape == (5, 40, 80, 3) and batch.dtype == np.uint8
+    for i in range(5):
+        np.testing.assert_array_equal(batch[i], resize_image(frames[i], 40, 80).numpy())
+    assert resize_batch(torch.zeros((0, 48, 64, 3), dtype=torch.uint8), 40, 80).shape == (0, 40, 80, 3)
+
+    def antialiased(x, h, w):
+        y = tf.image.resize(x, (h, w), method="bilinear", antialias=True)
+        return tf.cast(tf.clip_by_value(tf.round(y), 0.0, 255.0), tf.uint8).numpy()
+
+    up = resize_uint8(frames, 96, 80).numpy()
+    assert np.abs(up.astype(int) - antialiased(frames, 96, 80).astype(int)).max() <= 1
+    down = resize_uint8(frames, 24, 80).numpy()  # one axis shrinks: antialiased, exactly
+    np.testing.assert_array_equal(down, antialiased(frames, 24, 80))
+    plain = tf.cast(tf.round(tf.image.resize(frames, (24, 80), method="bilinear")), tf.uint8).numpy()
+    assert not np.array_equal(down, plain)
+
+
+def test_numpy_policy_pools_the_mean_of_each_grid_cell():
+    """The tiny RLDS policy's image input: the mean of each of POOL x POOL cells of the every-4th-pixel
+    image in [0, 1], cell-major then channel, for images large (disjoint cells) and tiny (overlapping)."""
+    from tasks.paths import CONF_ROOT
+    from tasks.targets import load_target
+    from tasks.verify_rlds import NumpyPolicy
+
+    policy = NumpyPolicy(load_target(CONF_ROOT / "targets" / "octo.yaml"))
+    rng = np.random.default_rng(5)
+    for shape in ((3, 256, 256, 3), (2, 240, 320, 3), (2, 8, 12, 3)):
+        images = rng.integers(0, 256, shape, dtype=np.uint8)
+        x = images[:, ::4, ::4].astype(np.float64) / 255.0
+        n = policy.POOL
+        edges = [np.linspace(0, x.shape[a], n + 1).astype(int) for a in (1, 2)]
+        expected = []
+        for r in range(n):
+            r0, r1 = edges[0][r], edges[0][r + 1]
+            r0, r1 = min(r0, x.shape[1] - 1), max(r1, min(r0, x.shape[1] - 1) + 1)
+            for c in range(n):
+                c0, c1 = edges[1][c], edges[1][c + 1]
+                c0, c1 = min(c0, x.shape[2] - 1), max(c1, min(c0, x.shape[2] - 1) + 1)
+                expected.append(x[:, r0:r1, c0:c1].mean(axis=(1, 2)))
+        np.testing.assert_allclose(policy._pool(images), np.concatenate(expected, axis=1), rtol=0, atol=1e-6)
