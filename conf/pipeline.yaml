@@ -61,7 +61,7 @@ consistency:                     # failed checks flag the episode for review (re
 export:
   dataset: databuild_demo
   version: 0.1.0
-  gzip_level: 4
+  gzip_level: 4                        # HDF5 gzip; RLDS depth tensors are the same deflated frames
   split_fractions: [0.8, 0.1, 0.1]     # stratified by task variant x modality availability
   grouping_keys: []                    # e.g. [scene, operator]: episodes sharing them share a split
   stats:                               # normalization statistics, train split only
@@ -69,7 +69,6 @@ export:
     depth_every: 10
     relative_accuracy: 0.005           # quantiles within 0.5% of the true value (DDSketch)
   png_compression: 3                   # zlib level of the RLDS export's PNG frames (lossless at any level)
-  depth_zlib_level: 3                  # zlib level of its float32 depth tensors (TFDS's default 6: 2x the time)
   rlds_shards: episode                 # one RLDS shard per episode, linked to its cached record (tfds: TFDS's count, copied)
   hdf5_layouts: [contract]             # add robomimic and/or act for those loaders
   act_pad_to: null                     # ACT layout: pad to this many steps (null: the longest episode)

@@ -23,6 +23,7 @@ from tasks import export_hdf5 as export_mod
 from tasks import stats as stats_mod
 from tasks.atomic import write_json_atomic
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
+from tasks.deflate import Deflated
 from tasks.modality_spec import ModalitySpec
 from tasks.parallel import bounded_map, in_subprocess
 from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
@@ -69,6 +70,7 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
     rlds = job.get("rlds")
     want = rlds is not None and cache.lookup(Stage.EXPORT_RLDS_EPISODE.value, rlds["key"]) is None
     frames: dict[str, list[Any]] = {}
+    deflated = Deflated(job["gzip_level"]) if want else None  # each depth frame deflated once, for both exports
     encoding = [0.0]  # seconds spent on the record's frames inside the HDF5 writer (PNG encoding)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -93,6 +95,7 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
             extra_metadata=job["extra"],
             gzip_level=job["gzip_level"],
             on_array=see,
+            deflated=deflated,
         )
         write_json_atomic(d / PARTIALS, {"episode_id": eid, "partials": partials}, indent=None)
         return {"episode": f"{eid}.h5", "partials": PARTIALS}, {}
@@ -103,24 +106,27 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
     record_cached = True
     if rlds is not None:
         path = cache.dir(Stage.EXPORT_HDF5.value, job["key"]) / f"{eid}.h5"
-        write = _record_writer(path, rlds, frames)
+        write = _record_writer(path, rlds, frames, deflated)
         _, record_cached = run_cached(cache, Stage.EXPORT_RLDS_EPISODE.value, rlds["key"], write)
     seconds = {"hdf5_seconds": t1 - t0 - encoding[0], "record_seconds": time.perf_counter() - t1 + encoding[0]}
     return {"hdf5_cached": hdf5_cached, "record_cached": record_cached, **seconds}
 
 
-def _record_writer(path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]]) -> Any:
+def _record_writer(
+    path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]], deflated: Deflated | None = None
+) -> Any:
     """The ``compute`` of one ``export_rlds_episode`` entry: the episode's serialized RLDS example, framed.
 
     TFDS's feature connectors and example serializer, and TFRecord framing of our own
-    (:mod:`tasks.rlds.tfrecord`): tensorflow is not loaded.
+    (:mod:`tasks.rlds.tfrecord`): tensorflow is not loaded. ``deflated`` holds the depth frames'
+    zlib streams the HDF5 writer made (the record's depth tensors are the same streams).
     """
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         from tasks.rlds.builder import EpisodeSerializer
 
         _, example = read_episode(path, rlds["spec"], rlds["png_level"], frames=frames or None)
-        data = EpisodeSerializer(rlds["spec"], rlds["zlib_level"])(example)
+        data = EpisodeSerializer(rlds["spec"], rlds["zlib_level"])(example, deflated)
         write_record_file(d / RLDS_RECORD, data)
         return {"record": RLDS_RECORD}, {"bytes": len(data)}
 
@@ -226,10 +232,11 @@ def _record_key(ctx: BuildContext, rspec: Any, hdf5_key: str) -> str:
     """The ``export_rlds_episode`` key of an episode's serialized RLDS example.
 
     The example depends on the episode's export (its ``export_hdf5`` key), the spec's modalities and
-    sizes (not the dataset's name or version: those are only in file names) and the zlib levels.
+    sizes (not the dataset's name or version: those are only in file names), the PNG level and
+    the gzip level (its depth tensors are the HDF5 file's deflated depth chunks).
     """
     shape = {k: v for k, v in dataclasses.asdict(rspec).items() if k not in ("name", "version")}
-    settings = ctx.cfg.slice("export.png_compression", "export.depth_zlib_level")
+    settings = ctx.cfg.slice("export.png_compression", "export.gzip_level")
     inputs = {"export_hdf5": hdf5_key, "spec": shape}
     return stage_key(Stage.EXPORT_RLDS_EPISODE.value, RLDS_STAGE_VERSION, settings, inputs)
 
@@ -237,7 +244,7 @@ def _record_key(ctx: BuildContext, rspec: Any, hdf5_key: str) -> str:
 def _record_job(ctx: BuildContext, rspec: Any, hdf5_key: str) -> dict[str, Any]:
     cfg = ctx.cfg.export
     key = _record_key(ctx, rspec, hdf5_key)
-    return {"key": key, "spec": rspec, "png_level": cfg.png_compression, "zlib_level": cfg.depth_zlib_level}
+    return {"key": key, "spec": rspec, "png_level": cfg.png_compression, "zlib_level": cfg.gzip_level}
 
 
 def _missing(ctx: BuildContext, job: dict[str, Any]) -> bool:

@@ -139,16 +139,16 @@ class ExportConfig(_Strict):
 
     dataset: str = Field("databuild_demo", pattern=r"^[a-z][a-z0-9_]{0,63}$", description="dataset name")
     version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="export version (semver)")
-    gzip_level: int = Field(4, ge=0, le=9, description="HDF5 gzip level of exported arrays")
+    gzip_level: int = Field(
+        4, ge=0, le=9, description="HDF5 gzip level of exported arrays; also the RLDS depth tensors' zlib level (the "
+        "same deflated bytes)"
+    )
     split_fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test fractions")
     grouping_keys: tuple[str, ...] = Field(
         (), description="metadata keys whose episodes share one split (e.g. scene, operator): no leakage"
     )
     stats: StatsConfig = StatsConfig()
     png_compression: int = Field(3, ge=0, le=9, description="zlib level of the RLDS export's PNG frames")
-    depth_zlib_level: int = Field(
-        3, ge=1, le=9, description="zlib level of the RLDS export's depth tensors (TFDS's own is 6: twice the time)"
-    )
     rlds_shards: Literal["episode", "tfds"] = Field(
         "episode",
         description="RLDS shards: episode (one per episode, hard links to the cached records: nothing is copied and "

@@ -7,6 +7,7 @@ from these files) carries bit-identical frames. One modality is in memory at a t
 from __future__ import annotations
 
 import json
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
+from tasks.deflate import Deflated
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
@@ -88,14 +90,20 @@ def write_export_episode(
     extra_metadata: dict[str, Any],
     gzip_level: int,
     on_array: Callable[[str, np.ndarray, bool], None] | None = None,
+    deflated: Deflated | None = None,
 ) -> None:
     """Write one export episode from its processed file, atomically.
 
     ``on_array(name, array, present)`` sees every numeric array as written (each observation
     modality, ``state``, ``actions``, ``action_joint``), e.g. for normalization statistics.
+    Depth frames are deflated here (one gzip chunk each, written as it is) and kept in
+    ``deflated`` when given (its level must be ``gzip_level``): the RLDS record of the same
+    frames reuses those streams (:mod:`tasks.deflate`).
     """
     see = on_array or (lambda name, array, present: None)
     comp = {"compression": "gzip", "compression_opts": gzip_level}
+    if deflated is not None and deflated.level != gzip_level:
+        raise ValueError(f"deflated streams at level {deflated.level}, the export's gzip level is {gzip_level}")
     with h5py.File(processed, "r") as src, atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         T = int(src["timestamps_ns"].shape[0])
         f.attrs["format"] = EXPORT_FORMAT
@@ -117,7 +125,11 @@ def write_export_episode(
             if data.shape != shape:
                 raise ValueError(f"{processed.name}: {m.name} exports as {data.shape}, the dataset as {shape}")
             chunks = (1, *shape[1:]) if len(shape) >= 3 and T > 0 else None
-            ds = obs.create_dataset(m.name, data=data, chunks=chunks, **comp)
+            if m.kind == ModalityKind.DEPTH and chunks is not None:
+                ds = obs.create_dataset(m.name, shape=shape, dtype=data.dtype, chunks=chunks, **comp)
+                _write_deflated(ds, data, gzip_level, deflated)
+            else:
+                ds = obs.create_dataset(m.name, data=data, chunks=chunks, **comp)
             see(m.name, data, present)
             del data
             ds.attrs["units"] = m.units
@@ -138,6 +150,19 @@ def write_export_episode(
         _copy_language(src, f.create_group("language"), T)
         meta = {**get_json(src, "metadata"), **extra_metadata}
         f.create_dataset("metadata", data=json.dumps(meta, sort_keys=True), dtype=h5py.string_dtype())
+
+
+def _write_deflated(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflated | None) -> None:
+    """Each frame as one gzip chunk deflated here (what HDF5's deflate filter stores: a zlib stream of its bytes).
+
+    The streams are kept in ``keep`` when given, for the RLDS record of the same frames.
+    """
+    frames = np.ascontiguousarray(frames, dtype=frames.dtype.newbyteorder("<"))
+    origin = (0,) * (frames.ndim - 1)
+    for t in range(frames.shape[0]):
+        data = frames[t].tobytes()
+        stream = zlib.compress(data, level) if keep is None else keep.add(data)
+        ds.id.write_direct_chunk((t, *origin), stream)
 
 
 def present_modalities(processed: Path) -> tuple[str, ...]:

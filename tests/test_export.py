@@ -11,6 +11,7 @@ import os
 import shutil
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import h5py
@@ -186,6 +187,33 @@ def test_rlds_frames_are_the_hdf5_frames_bit_for_bit(world: dict):
             np.testing.assert_array_equal(masks, np.broadcast_to(f["modality_mask"][()], masks.shape))
         n += 1
     assert n == 2
+
+
+def test_each_depth_frame_is_deflated_once_for_both_exports(world: dict):
+    """The HDF5 file's depth chunks are gzip chunks at the export's level (one frame each), and the RLDS
+    record's depth tensors are those very chunks' bytes: the frame was deflated once for both exports."""
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    from tasks.rlds.tfrecord import read_records
+
+    export, rep = world["export"], world["first"]["report"]
+    rlds = export / "rlds" / rep["dataset"] / rep["version"]
+    checked = 0
+    for shard in sorted(rlds.glob(f"{rep['dataset']}-val.tfrecord-*")):
+        (record,) = read_records(shard)
+        example = tf_example_pb2.Example.FromString(record)
+        eid = example.features.feature["episode_metadata/episode_id"].bytes_list.value[0].decode()
+        tensors = list(example.features.feature["steps/observation/depth_primary"].bytes_list.value)
+        with h5py.File(export / "hdf5" / "val" / f"{eid}.h5", "r") as f:
+            ds = f["observations/depth_primary"]
+            assert (ds.compression, ds.compression_opts, ds.chunks) == ("gzip", 4, (1, *ds.shape[1:]))
+            chunks = [ds.id.read_direct_chunk((t, 0, 0))[1] for t in range(ds.shape[0])]
+            assert len(chunks) == len(tensors) > 0
+            assert chunks == tensors
+            first = np.frombuffer(zlib.decompress(tensors[0]), "<f4").reshape(ds.shape[1:])
+            np.testing.assert_array_equal(first, ds[0])
+        checked += 1
+    assert checked == 2
 
 
 def test_layouts_are_written_from_the_contract_files(world: dict):

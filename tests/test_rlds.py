@@ -22,6 +22,7 @@ import pytest  # noqa: E402
 import tensorflow_datasets as tfds  # noqa: E402
 from tensorflow_datasets.core.utils import gcs_utils  # noqa: E402
 
+from tasks.deflate import Deflated  # noqa: E402
 from tasks.resize import resize_depth  # noqa: E402
 from tasks.rlds.builder import (  # noqa: E402
     assemble,
@@ -527,7 +528,7 @@ def test_tfrecord_framing_is_tensorflows(tmp_path):
     """Our TF-free framing writes the bytes ``tf.io.TFRecordWriter`` writes, and tf.data reads them back."""
     import tensorflow as tf
 
-    from tasks.rlds.tfrecord import frame, masked_crc32c
+    from tasks.rlds.tfrecord import frame, masked_crc32c, read_records
 
     assert masked_crc32c(b"") == 0xA282EAD8  # CRC32C of nothing is 0: the mask's delta alone
     payloads = [b"", b"x", bytes(range(256)) * 4096, np.random.default_rng(0).bytes(3_000_001)]
@@ -541,7 +542,13 @@ def test_tfrecord_framing_is_tensorflows(tmp_path):
     both = tmp_path / "two.tfrecord"
     both.write_bytes(frame(payloads[1]) + frame(payloads[2]))
     assert [r.numpy() for r in tf.data.TFRecordDataset(str(both))] == payloads[1:3]
+    assert read_records(both) == payloads[1:3] and read_records(tmp_path / "tf-0.tfrecord") == [b""]
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary left
+    for cut, what in ((both.read_bytes()[:-1], "truncated"), (both.read_bytes()[:-1] + b"?", "data CRC")):
+        bad = tmp_path / "bad.tfrecord"
+        bad.write_bytes(cut)
+        with pytest.raises(ValueError, match=what):
+            read_records(bad)
 
 
 def test_records_from_frames_in_memory_equal_records_read_back(export, built):
@@ -563,9 +570,30 @@ def test_records_from_frames_in_memory_equal_records_read_back(export, built):
                 assert export_frames("joint_positions", arrays["rgb_primary"], spec, 3) is None
                 eid, from_memory = read_episode(path, spec, 3, frames=frames)
                 assert eid == path.stem
-                assert serialize(from_memory) == serialize(read_episode(path, spec, 3)[1])
+                record = serialize(from_memory)
+                assert record == serialize(read_episode(path, spec, 3)[1])
+                deflated = Deflated(3)  # the HDF5 writer's streams of the file's depth frames
+                for frame in arrays["depth_primary"]:
+                    deflated.add(np.ascontiguousarray(frame, "<f4").tobytes())
+                assert serialize(from_memory, deflated) == record
     with pytest.raises(ValueError, match="frame count other than T"):
         read_episode(path, spec, 3, frames={**frames, "rgb_primary": frames["rgb_primary"][:-1]})
+    with pytest.raises(ValueError, match="level 4, the serializer's zlib level is 3"):
+        serialize(from_memory, Deflated(4))
+
+
+def test_deflated_streams_are_what_compressing_gives():
+    """A kept stream is returned for the same bytes; other bytes are compressed (and not kept); the level is checked."""
+    import zlib
+
+    rng = np.random.default_rng(1)
+    frames = [rng.random((16, 16), dtype=np.float32).tobytes() for _ in range(3)]
+    d = Deflated(4)
+    assert [d.add(f) for f in frames[:2]] == [zlib.compress(f, 4) for f in frames[:2]] and len(d) == 2
+    assert d.compress(frames[0]) is d.add(frames[0])  # the kept stream itself, not compressed again
+    assert d.compress(frames[2]) == zlib.compress(frames[2], 4) and len(d) == 2
+    with pytest.raises(ValueError, match="0..9"):
+        Deflated(10)
 
 
 def test_writing_records_never_loads_tensorflow(export, tmp_path):

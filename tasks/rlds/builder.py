@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import tensorflow_datasets as tfds
 
+from tasks.deflate import Deflated
 from tasks.parallel import bounded_map
 from tasks.rlds.episode import read_episode
 from tasks.rlds.spec import ACTION_DIM, METADATA_TEXT_KEYS, STATE_DIM, RldsSpec, episode_files
@@ -247,9 +248,17 @@ class EpisodeSerializer:
         self._serializer = example_serializer.ExampleSerializer(self.features.get_serialized_info())
         self._zlib_level = zlib_level
 
-    def __call__(self, example: Mapping[str, Any]) -> bytes:
-        """The serialized ``tf.train.Example`` of one episode."""
-        with _zlib_level(self._zlib_level):
+    def __call__(self, example: Mapping[str, Any], deflated: Deflated | None = None) -> bytes:
+        """The serialized ``tf.train.Example`` of one episode.
+
+        ``deflated``: zlib streams already made of the episode's depth frames (by the HDF5 writer,
+        at this serializer's level), used instead of compressing those frames again; the bytes are
+        the same either way.
+        """
+        level = self._zlib_level
+        if deflated is not None and level is not None and deflated.level != level:
+            raise ValueError(f"deflated streams at level {deflated.level}, the serializer's zlib level is {level}")
+        with _zlib_level(level, deflated if level is not None else None):
             encoded = self.features.encode_example(example)
         return self._serializer.get_tf_example(encoded).SerializeToString(deterministic=True)
 
@@ -446,11 +455,12 @@ def write_rlds(
 
 
 @contextlib.contextmanager
-def _zlib_level(level: int | None) -> Iterator[None]:
+def _zlib_level(level: int | None, deflated: Deflated | None = None) -> Iterator[None]:
     """Compress ``Encoding.ZLIB`` tensors at ``level`` while the dataset is written (None: TFDS's default).
 
     TFDS calls ``zlib.compress(bytes)`` (level 6) in its writer's one process, the serial part of the
     RLDS export; the stream format does not depend on the level, so every reader is unaffected.
+    With ``deflated`` (at ``level``), a tensor whose bytes it holds a stream of takes that stream.
     """
     if level is None:
         yield
@@ -459,10 +469,9 @@ def _zlib_level(level: int | None) -> Iterator[None]:
 
     from tensorflow_datasets.core.features import tensor_feature
 
+    streams = deflated if deflated is not None else Deflated(level)
     before = tensor_feature.zlib
-    tensor_feature.zlib = types.SimpleNamespace(
-        compress=lambda data: zlib.compress(data, level), decompress=zlib.decompress
-    )
+    tensor_feature.zlib = types.SimpleNamespace(compress=streams.compress, decompress=zlib.decompress)
     try:
         yield
     finally:

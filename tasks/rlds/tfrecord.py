@@ -47,3 +47,28 @@ def write_record_file(path: Path | str, serialized: bytes) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def read_records(path: Path | str) -> list[bytes]:
+    """Every record of a TFRecord file, each checked against its two CRCs.
+
+    Raises:
+        ValueError: on a truncated file or a CRC that does not match (naming the file and the offset).
+    """
+    path = Path(path)
+    blob = path.read_bytes()
+    out, at = [], 0
+    while at < len(blob):
+        if at + 12 > len(blob):
+            raise ValueError(f"{path}: truncated record header at byte {at}")
+        header = blob[at : at + 8]
+        (length,) = struct.unpack("<Q", header)
+        (crc,) = struct.unpack("<I", blob[at + 8 : at + 12])
+        data, footer = blob[at + 12 : at + 12 + length], blob[at + 12 + length : at + 16 + length]
+        if crc != masked_crc32c(header) or len(data) != length or len(footer) != 4:
+            raise ValueError(f"{path}: bad or truncated record at byte {at}")
+        if struct.unpack("<I", footer)[0] != masked_crc32c(data):
+            raise ValueError(f"{path}: record at byte {at} fails its data CRC")
+        out.append(data)
+        at += 16 + length
+    return out
