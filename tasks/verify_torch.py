@@ -109,12 +109,13 @@ def step_inputs(
     f: h5py.File,
     s: int,
     read: dict[Any, Any],
-    vectors: dict[str, np.ndarray] | None = None,
+    vectors: dict[Any, Any] | None = None,
 ) -> dict:
     """Step ``s`` of an open episode file as one target's inputs, cameras at the file's size.
 
     ``read`` shares the step's frames between targets; ``vectors`` holds whole (T, d) vector
-    arrays of the episode, read once (a per-step h5py read costs more than the row). Frames are
+    arrays of the episode, read once (a per-step h5py read costs more than the row), and its
+    frames' datasets (a path lookup costs as much as a small read). Frames are
     read only on the steps ``ep.frames`` picks; elsewhere a camera is None, which
     :func:`collate_steps` leaves out of the batch (no zeros are made and stacked). The batch's
     frames are resized to the target's sizes after collation (:func:`resize_cameras`).
@@ -123,7 +124,9 @@ def step_inputs(
 
     def frame(path: str) -> torch.Tensor:
         if path not in read:
-            read[path] = torch.from_numpy(f[path][s])
+            if ("dataset", path) not in vectors:  # the episode's h5py dataset, looked up once
+                vectors["dataset", path] = f[path]
+            read[path] = torch.from_numpy(vectors["dataset", path][s])
         return read[path]
 
     def vector(path: str) -> np.ndarray:
@@ -175,7 +178,7 @@ class ExportSteps(Dataset):
         self.episodes, self.t, self.plan = list(episodes), t, plan
         self.index = [(e, s) for e, ep in enumerate(self.episodes) for s in range(ep.steps)]
         self._handles: dict[int, h5py.File] = {}
-        self._vectors: tuple[int, dict[str, np.ndarray]] = (-1, {})  # one episode's vector arrays
+        self._vectors: tuple[int, dict[Any, Any]] = (-1, {})  # one episode's vector arrays
         self._pid = os.getpid()
 
     def __len__(self) -> int:
@@ -192,7 +195,7 @@ class ExportSteps(Dataset):
         e, s = self.index[i]
         return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {}, self._episode_vectors(e))
 
-    def _episode_vectors(self, e: int) -> dict[str, np.ndarray]:
+    def _episode_vectors(self, e: int) -> dict[Any, Any]:
         if self._vectors[0] != e:
             self._vectors = (e, {})
         return self._vectors[1]
@@ -258,9 +261,10 @@ def scan_episodes(
 class TinyPolicy(nn.Module):
     """A tiny randomly initialised policy (fixed seed) consuming every input of a target.
 
-    Each camera: conv -> relu -> 2x2 average pool -> linear; each proprio vector: linear -> tanh; the
-    instruction: a mean byte embedding. Each modality's features are multiplied by its mask, so a
-    masked-out modality contributes zeros; a tanh MLP maps them to an action-sized vector.
+    Each camera: every 4th pixel (as :class:`tasks.verify_rlds.NumpyPolicy` reads it) -> 3x3 conv ->
+    relu -> 2x2 average pool; each proprio vector: linear -> tanh; the instruction: a mean byte
+    embedding. Each modality's features are multiplied by its mask, so a masked-out modality
+    contributes zeros; a tanh MLP maps them to an action-sized vector.
     """
 
     def __init__(self, t: Target, seed: int = SEED) -> None:
@@ -271,7 +275,7 @@ class TinyPolicy(nn.Module):
             self.cams = nn.ModuleDict(
                 {
                     c.name: nn.Sequential(
-                        nn.Conv2d(3, 8, 5, stride=4, padding=2), nn.ReLU(), nn.AdaptiveAvgPool2d(2), nn.Flatten()
+                        nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(), nn.AdaptiveAvgPool2d(2), nn.Flatten()
                     )
                     for c in t.cameras
                 }
@@ -287,7 +291,7 @@ class TinyPolicy(nn.Module):
         col = {m: j for j, m in enumerate(self.t.modalities)}
         feats = []
         for c in self.t.cameras:
-            x = batch[c.name].permute(0, 3, 1, 2).float() / 255.0  # (B, 3, h, w)
+            x = batch[c.name][:, ::4, ::4].permute(0, 3, 1, 2).float() / 255.0  # (B, 3, h/4, w/4)
             feats.append(self.cams[c.name](x) * mask[:, col[c.name], None])
         for p in self.t.proprio:
             m = mask[:, col[p.key], None] if p.key != STATE_KEY else 1.0
