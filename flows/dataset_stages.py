@@ -404,7 +404,9 @@ def assemble_dataset(
                 f"export {dataset} {version} failed verification through the dataloaders; nothing was published "
                 f"(the previous version is intact), report in {failed_report}: " + " | ".join(failures)
             )
-        publish_mod.write_manifest(staging, ckey, {"dataset": dataset, "version": version})
+        publish_mod.write_manifest(
+            staging, ckey, {"dataset": dataset, "version": version}, workers=ctx.cfg.runner.max_workers
+        )
         publish_mod.publish(staging, root / version)
     finally:
         if staging.exists():

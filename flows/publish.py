@@ -21,6 +21,7 @@ import json
 import os
 import re
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -104,13 +105,18 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_manifest(staging: Path, content_key: str, extra: dict[str, Any]) -> dict[str, Any]:
-    """``manifest.json``: every file's sha256 and size (relative paths), the content key, and ``extra``."""
-    files = {}
-    for p in sorted(staging.rglob("*")):
-        if p.is_file() and p.name != MANIFEST:
-            rel = p.relative_to(staging).as_posix()
-            files[rel] = {"sha256": file_digest(p), "bytes": p.stat().st_size}
+def write_manifest(staging: Path, content_key: str, extra: dict[str, Any], workers: int = 2) -> dict[str, Any]:
+    """``manifest.json``: every file's sha256 and size (relative paths), the content key, and ``extra``.
+
+    Files are hashed on ``workers`` threads (hashlib releases the GIL on large blocks).
+    """
+    paths = [p for p in sorted(staging.rglob("*")) if p.is_file() and p.name != MANIFEST]
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        digests = list(pool.map(file_digest, paths))
+    files = {
+        p.relative_to(staging).as_posix(): {"sha256": d, "bytes": p.stat().st_size}
+        for p, d in zip(paths, digests, strict=True)
+    }
     doc = {"content_key": content_key, **extra, "volatile": list(VOLATILE), "files": files}
     write_json_atomic(staging / MANIFEST, doc)
     return doc
