@@ -82,11 +82,6 @@ class Episode:
     frames: tuple[bool, ...] = ()  # per step: its frames are read (all when empty)
 
 
-def resize_image(image: np.ndarray, height: int, width: int) -> torch.Tensor:
-    """(H, W, 3) uint8 -> (height, width, 3) uint8 tensor; bilinear with antialias, as a model-side resize."""
-    return resize_batch(torch.from_numpy(np.ascontiguousarray(image))[None], height, width)[0]
-
-
 def resize_batch(frames: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """(F, H, W, 3) uint8 -> (F, height, width, 3) uint8: bilinear with antialias, on the batch at once.
 
@@ -109,30 +104,31 @@ def step_inputs(
     f: h5py.File,
     s: int,
     read: dict[Any, Any],
-    vectors: dict[Any, Any] | None = None,
+    cache: dict[Any, Any] | None = None,
 ) -> dict:
     """Step ``s`` of an open episode file as one target's inputs, cameras at the file's size.
 
-    ``read`` shares the step's frames between targets; ``vectors`` holds whole (T, d) vector
-    arrays of the episode, read once (a per-step h5py read costs more than the row), and its
-    frames' datasets (a path lookup costs as much as a small read). Frames are
+    ``read`` shares the step's frames between targets; ``cache`` is the episode's, across its
+    steps: its whole (T, d) vector arrays by path, read once (a per-step h5py read costs more than
+    the row), and its frames' h5py datasets by ``("dataset", path)`` (a path lookup costs as much
+    as a small read). Frames are
     read only on the steps ``ep.frames`` picks; elsewhere a camera is None, which
     :func:`collate_steps` leaves out of the batch (no zeros are made and stacked). The batch's
     frames are resized to the target's sizes after collation (:func:`resize_cameras`).
     """
-    vectors = {} if vectors is None else vectors
+    cache = {} if cache is None else cache
 
     def frame(path: str) -> torch.Tensor:
         if path not in read:
-            if ("dataset", path) not in vectors:  # the episode's h5py dataset, looked up once
-                vectors["dataset", path] = f[path]
-            read[path] = torch.from_numpy(vectors["dataset", path][s])
+            if ("dataset", path) not in cache:
+                cache["dataset", path] = f[path]
+            read[path] = torch.from_numpy(cache["dataset", path][s])
         return read[path]
 
     def vector(path: str) -> np.ndarray:
-        if path not in vectors:
-            vectors[path] = f[path][()]
-        return vectors[path][s]
+        if path not in cache:
+            cache[path] = f[path][()]
+        return cache[path][s]
 
     framed = not ep.frames or ep.frames[s]
     out: dict[str, Any] = {}
@@ -178,7 +174,7 @@ class ExportSteps(Dataset):
         self.episodes, self.t, self.plan = list(episodes), t, plan
         self.index = [(e, s) for e, ep in enumerate(self.episodes) for s in range(ep.steps)]
         self._handles: dict[int, h5py.File] = {}
-        self._vectors: tuple[int, dict[Any, Any]] = (-1, {})  # one episode's vector arrays
+        self._cache: tuple[int, dict[Any, Any]] = (-1, {})  # one episode's vector arrays and datasets
         self._pid = os.getpid()
 
     def __len__(self) -> int:
@@ -186,19 +182,19 @@ class ExportSteps(Dataset):
 
     def _file(self, e: int) -> h5py.File:
         if self._pid != os.getpid():  # a forked worker: never use the parent's handles
-            self._handles, self._vectors, self._pid = {}, (-1, {}), os.getpid()
+            self._handles, self._cache, self._pid = {}, (-1, {}), os.getpid()
         if e not in self._handles:
             self._handles[e] = h5py.File(self.episodes[e].path, "r")
         return self._handles[e]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {}, self._episode_vectors(e))
+        return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {}, self._episode_cache(e))
 
-    def _episode_vectors(self, e: int) -> dict[Any, Any]:
-        if self._vectors[0] != e:
-            self._vectors = (e, {})
-        return self._vectors[1]
+    def _episode_cache(self, e: int) -> dict[Any, Any]:
+        if self._cache[0] != e:
+            self._cache = (e, {})
+        return self._cache[1]
 
     def close(self) -> None:
         """Close this process's handles."""
@@ -207,7 +203,7 @@ class ExportSteps(Dataset):
         self._handles = {}
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_handles": {}, "_vectors": (-1, {})}  # a spawned worker opens its own
+        return {**self.__dict__, "_handles": {}, "_cache": (-1, {})}  # a spawned worker opens its own
 
 
 class SharedSteps(ExportSteps):
@@ -222,8 +218,8 @@ class SharedSteps(ExportSteps):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        f, read, vectors = self._file(e), {}, self._episode_vectors(e)
-        return {t.name: step_inputs(t, plan, eps[e], f, s, read, vectors) for t, plan, eps in self.members}
+        f, read, cache = self._file(e), {}, self._episode_cache(e)
+        return {t.name: step_inputs(t, plan, eps[e], f, s, read, cache) for t, plan, eps in self.members}
 
 
 def scan_episodes(

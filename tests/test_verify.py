@@ -220,8 +220,13 @@ def test_torch_batches_with_few_or_no_framed_steps_give_the_same_result(export, 
 
 
 def test_resize_tf_and_torch_agree_and_keep_native_size():
+    import torch
+
     from tasks.verify_rlds import resize_uint8
-    from tasks.verify_torch import resize_image
+    from tasks.verify_torch import resize_batch
+
+    def resize_image(image, h, w):
+        return resize_batch(torch.from_numpy(image)[None], h, w)[0]
 
     y, x = np.mgrid[0:32, 0:40]
     img = np.stack([x * 6, y * 7, np.full_like(x, 90)], axis=-1).astype(np.uint8)  # (32, 40, 3) smooth
@@ -490,14 +495,14 @@ def test_batch_resize_equals_frame_by_frame_and_tf_enlargement_takes_the_plain_k
     import torch
 
     from tasks.verify_rlds import resize_uint8
-    from tasks.verify_torch import resize_batch, resize_image
+    from tasks.verify_torch import resize_batch
 
     rng = np.random.default_rng(3)
     frames = rng.integers(0, 256, (5, 48, 64, 3), dtype=np.uint8)
     batch = resize_batch(torch.from_numpy(frames), 40, 80).numpy()
     assert batch.shape == (5, 40, 80, 3) and batch.dtype == np.uint8
     for i in range(5):
-        np.testing.assert_array_equal(batch[i], resize_image(frames[i], 40, 80).numpy())
+        np.testing.assert_array_equal(batch[i], resize_batch(torch.from_numpy(frames[i])[None], 40, 80)[0].numpy())
     assert resize_batch(torch.zeros((0, 48, 64, 3), dtype=torch.uint8), 40, 80).shape == (0, 40, 80, 3)
 
     def antialiased(x, h, w):
