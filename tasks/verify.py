@@ -13,7 +13,7 @@ This module holds what both loaders share (the schema plan, the per-batch checks
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -349,13 +349,68 @@ def verify_hdf5(export_dir: Path, targets: Sequence[Target], *, max_episodes: in
     return impl.verify_hdf5(Path(export_dir), targets, max_episodes=max_episodes, **kw)
 
 
+#: In a staggered RLDS loader's process: set by the parent once the HDF5 loader is done (see ``verify_export``).
+_GATE: Any = None
+
+
+def _install_gate(gate: Any) -> None:
+    """Pool initializer: the event the RLDS loader waits on before it reads.
+
+    An initializer's arguments are the only way to hand a spawned worker an event (a call's cannot be).
+    """
+    global _GATE
+    _GATE = gate
+
+
+def _await_gate() -> None:
+    """Block until the parent opens the gate; leave if the parent is gone (never an orphan waiting forever)."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    while not _GATE.wait(0.5):
+        if parent is not None and not parent.is_alive():
+            raise SystemExit("verify: the build process is gone")
+
+
 def _verify_loader(
     job: tuple[str, str], targets: list[Target], max_episodes: int, frame_stride: int, known: Mapping[str, Any]
 ) -> dict[str, Any]:
-    """One loader's result (runs in a worker process)."""
+    """One loader's result (runs in a worker process; a staggered RLDS loader waits for the gate to read)."""
     loader, where = job
-    fn = verify_rlds if loader == "rlds" else verify_hdf5
-    return fn(Path(where), targets, max_episodes=max_episodes, frame_stride=frame_stride, known=known.get(loader))
+    kw: dict[str, Any] = {"max_episodes": max_episodes, "frame_stride": frame_stride, "known": known.get(loader)}
+    if loader == "rlds":
+        kw["ready"] = _await_gate if _GATE is not None else None
+        return verify_rlds(Path(where), targets, **kw)
+    return verify_hdf5(Path(where), targets, **kw)
+
+
+def _staggered(
+    jobs: list[tuple[str, str]], args: tuple[Any, ...], fn: Callable[..., dict[str, Any]] = _verify_loader
+) -> list[dict[str, Any]]:
+    """Each loader in a process of its own; the RLDS one is set up while the HDF5 one reads, and reads after it.
+
+    Tensorflow's ~5 s start-up (import, dataset opened, pipeline traced) on one core fills the core
+    the torch loader leaves idle; the two never read at once (their threads contend on 2 cores, and
+    both reading peaks together would be ~1.4 GB). ``fn``: the loader call (tests substitute one).
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    spawn = multiprocessing.get_context("spawn")
+    gate = spawn.Event()
+    with (
+        ProcessPoolExecutor(1, mp_context=spawn) as first,
+        ProcessPoolExecutor(1, mp_context=spawn, initializer=_install_gate, initargs=(gate,)) as second,
+    ):
+        hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
+        hdf5 = first.submit(fn, hdf5_job, *args)
+        rlds = second.submit(fn, rlds_job, *args)
+        try:
+            hdf5_result = hdf5.result()
+        finally:
+            gate.set()  # also when the HDF5 loader failed: the RLDS one must not wait forever
+        out = {"hdf5": hdf5_result, "rlds": rlds.result()}
+    return [out[loader] for loader, _ in jobs]
 
 
 def verify_export(
@@ -377,8 +432,9 @@ def verify_export(
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
         workers: 2 runs the two loaders side by side, each in a process of its own; 1 runs them one
-            after the other, each in a process of its own (peak memory: one loader's, ~1 GB for
-            tensorflow's); 0 runs both in this process.
+            after the other, each in a process of its own, the RLDS one started (tensorflow imported, the
+            dataset opened) while the HDF5 one reads (:func:`_staggered`; peak memory: ~1 GB for
+            tensorflow's, ~0.4 GB for torch's); 0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
             every step's vectors, mask and language are checked either way.
         known: loader (``rlds``, ``hdf5``) -> episode id -> target name -> :meth:`Tally.state` of
@@ -397,7 +453,9 @@ def verify_export(
     else:
         not_verified = [f"{t.name}: rlds (no rlds_dir given)" for t in targets if "rlds" in t.loaders]
     args = (list(targets), max_episodes, frame_stride, dict(known or {}))
-    if workers == 1:
+    if workers == 1 and len(jobs) == 2:
+        per_loader = _staggered(jobs, args)
+    elif workers == 1:
         per_loader = [in_subprocess(_verify_loader, job, *args) for job in jobs]
     else:  # 0: both here (bounded_map runs in this process below 2 workers)
         per_loader = list(bounded_map(_verify_loader, jobs, workers=workers, args=args))

@@ -9,7 +9,7 @@ kept. The checks and the result are :mod:`tasks.verify`'s; the tiny policy here 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -281,6 +281,7 @@ def verify_rlds(
     mask_names: Sequence[str] | None = None,
     frame_stride: int = FRAME_STRIDE,
     known: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None,
+    ready: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Read the RLDS dataset as each target's loader would and check every step it yields.
 
@@ -297,6 +298,8 @@ def verify_rlds(
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step).
         known: findings of episodes verified before (see above); an episode is known only when
             every active target has a state for it.
+        ready: called once everything is set up (the dataset opened, the first split's pipeline
+            made), before any record is read: a caller that staggers the loaders blocks in it.
 
     Returns:
         ``{"loader": "rlds", "passed", "dataset_dir", "splits", "targets": [per-target result],
@@ -344,6 +347,11 @@ def verify_rlds(
                 tally.absorb(eid, one.state())
 
         lead = active[0][2]  # every active tally sees the same episodes
+        made = {}
+        if splits and not reuse:  # traced before ``ready``: only reading is left after it
+            made[splits[0]] = episode_pipeline(builder, splits[0], sizes, take=max_episodes, frame_stride=frame_stride)
+        if ready is not None:
+            ready()
         for split in splits:
             left = max_episodes - len(lead.episodes)
             if left <= 0:
@@ -351,7 +359,10 @@ def verify_rlds(
             before = len(lead.episodes)
             order = episode_ids(builder, split, take=left) if reuse else []
             skip = [e for e in order if e in reuse]
-            pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride, skip=skip)
+            if split in made:
+                pipeline = made.pop(split)
+            else:
+                pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride, skip=skip)
             fresh = pipeline.as_numpy_iterator()
 
             if not order:  # nothing known: every episode, as it comes

@@ -73,3 +73,32 @@ def make_episode(episode_id: str = "ep-0001", seconds: float = 2.0, image: int =
         observations=obs,
         actions=acts,
     )
+
+
+def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any]:
+    """A stand-in loader for ``tasks.verify._staggered`` (module level: spawned workers import it).
+
+    Appends ``<loader> <event> <time>`` lines to ``log``: the HDF5 one reads for 1 s (or fails);
+    the RLDS one says when it is set up and when the gate let it read.
+    """
+    import time
+    from pathlib import Path
+
+    from tasks import verify
+
+    loader = job[0]
+
+    def note(event: str) -> None:
+        with Path(log).open("a") as f:
+            f.write(f"{loader} {event} {time.time()}\n")
+
+    note("started")
+    if loader == "hdf5":
+        time.sleep(1.0)
+        if fail:
+            raise RuntimeError("hdf5 loader broke")
+        note("done")
+    else:
+        verify._await_gate()
+        note("reading")
+    return {"loader": loader, "targets": []}

@@ -540,3 +540,59 @@ def test_numpy_policy_pools_the_mean_of_each_grid_cell():
                 c0, c1 = min(c0, x.shape[2] - 1), max(c1, min(c0, x.shape[2] - 1) + 1)
                 expected.append(x[:, r0:r1, c0:c1].mean(axis=(1, 2)))
         np.testing.assert_allclose(policy._pool(images), np.concatenate(expected, axis=1), rtol=0, atol=1e-6)
+
+
+def test_staggered_loaders_give_the_result_of_one_process(export, rlds_dir, targets, results):
+    """What a build runs (``runner.isolate``, not side by side): each loader in its own process, the RLDS
+    one set up while the HDF5 one reads; the same result as both in this process and side by side."""
+    here = verify_export(export, targets, rlds_dir=rlds_dir, workers=0)
+    staggered = verify_export(export, targets, rlds_dir=rlds_dir, workers=1)
+    assert staggered == here
+    assert staggered["targets"] == results["targets"]
+    assert [r["loader"] for r in staggered["targets"]] == ["rlds"] * 4 + ["hdf5"] * 4
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_path, fail):
+    """The RLDS loader's process starts with the HDF5 one's but passes the gate only once that one is done;
+    when the HDF5 loader fails, its error is raised and the RLDS one is let go (nothing hangs)."""
+    import threading
+
+    from factories import staggered_probe
+
+    from tasks.verify import _staggered
+
+    log = tmp_path / "log"
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["result"] = _staggered([("rlds", "r"), ("hdf5", "h")], (str(log), fail), fn=staggered_probe)
+        except Exception as exc:  # noqa: BLE001 - checked below
+            out["error"] = exc
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(120)
+    assert not worker.is_alive(), "a staggered loader hangs"
+    when = {" ".join(line.split()[:2]): float(line.split()[2]) for line in log.read_text().splitlines()}
+    assert when["rlds started"] < when["hdf5 started"] + 1.0  # set up while the HDF5 loader reads
+    if fail:
+        assert str(out["error"]) == "hdf5 loader broke" and "hdf5 done" not in when
+        assert "rlds reading" in when  # let go all the same
+    else:
+        assert [r["loader"] for r in out["result"]] == ["rlds", "hdf5"]  # in the jobs' order
+        assert when["rlds reading"] >= when["hdf5 done"]
+
+
+def test_rlds_ready_is_called_once_set_up_and_before_reading(rlds_dir, targets, results, monkeypatch):
+    from tasks import verify_rlds as impl
+
+    read: list[str] = []
+    batch = impl.target_batch
+    monkeypatch.setattr(impl, "target_batch", lambda t, *a: read.append(t.name) or batch(t, *a))
+    seen: list[int] = []
+    res = verify_rlds(rlds_dir, targets, ready=lambda: seen.append(len(read)))
+    assert seen == [0]  # called once, before any episode was read
+    assert len(read) == 4 * len(EPISODES)  # every target read every episode after it
+    assert res["targets"] == [r for r in results["targets"] if r["loader"] == "rlds"]
