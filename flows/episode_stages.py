@@ -45,7 +45,15 @@ from tasks.annotations import captions_path, narrations_path, read_captions, rea
 from tasks.calibration import CalibrationError, CalibrationFile, resolve_urdf
 from tasks.config import ConfigError
 from tasks.episode import RawEpisode
-from tasks.processed_io import depth_completion, read_aligned, read_groups, write_aligned, write_groups, write_processed
+from tasks.processed_io import (
+    aligned_as_read,
+    depth_completion,
+    read_aligned,
+    read_groups,
+    write_aligned,
+    write_groups,
+    write_processed,
+)
 from tasks.raw_format import RawEpisodeError, read_raw_episode
 from tasks.task_catalogue import load_catalogue, task_modalities_check
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
@@ -112,7 +120,7 @@ def _raw(rec: Record, ctx: BuildContext, memo: Memo | None) -> RawEpisode:
 
 
 def _aligned(rec: Record, memo: Memo | None) -> tuple[Any, dict[str, dict[str, Any]]]:
-    """The aligned episode as written to the align stage's cache (read once per chain)."""
+    """The aligned episode as written to the align stage's cache (read once per chain; not at all after align ran)."""
     if memo is None:
         return read_aligned(Path(rec["paths"]["aligned"]))
     if "aligned" not in memo:
@@ -298,6 +306,8 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
             return {}, {"error": str(exc)}
         attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
         write_aligned(d / "aligned.h5", aligned, attrs)
+        if memo is not None:  # the later stages see what they would read back, without reading it
+            memo["aligned"] = aligned_as_read(d / "aligned.h5", aligned)
         return {"aligned": "aligned.h5"}, {"steps": int(aligned.timestamps_ns.shape[0])}
 
     record, cached = run_cached(ctx.cache, Stage.ALIGN.value, key, compute)

@@ -81,6 +81,45 @@ def write_aligned(path: Path, aligned: AlignedEpisode, stream_attrs: dict[str, d
             w.create_dataset("max_norm", data=aligned.ft_window_max_norm)
 
 
+def _stream_attrs(g: h5py.Group) -> dict[str, Any]:
+    a = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in a.items()}
+
+
+def aligned_as_read(path: Path, aligned: AlignedEpisode) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]:
+    """What :func:`read_aligned` of ``path`` gives, for the ``aligned`` just written there, without its arrays' read.
+
+    The streams in the file's (name) order, ``control_hz`` a float, the attributes read back (the
+    file's form: JSON strings, lists); the arrays are ``aligned``'s own, made read-only so that a
+    later stage cannot change what the next one sees.
+    """
+
+    def frozen(*arrays: np.ndarray | None) -> None:
+        for a in arrays:
+            if a is not None:
+                a.setflags(write=False)
+
+    for s in (*aligned.observations.values(), *aligned.actions.values()):
+        frozen(s.data, s.source_index, s.staleness_ns, s.valid)
+    for n in aligned.native.values():
+        frozen(n.data, n.timestamps_ns)
+    frozen(aligned.timestamps_ns, aligned.ft_window_mean, aligned.ft_window_max_norm)
+    with h5py.File(path, "r") as f:
+        attrs = {name: _stream_attrs(g) for name, g in f["streams"].items()}
+        episode_id, control_hz = str(f.attrs["episode_id"]), float(f.attrs["control_hz"])
+    as_read = AlignedEpisode(
+        episode_id=episode_id,
+        timestamps_ns=aligned.timestamps_ns,
+        control_hz=control_hz,
+        observations={n: aligned.observations[n] for n in attrs if n in aligned.observations},
+        actions={n: aligned.actions[n] for n in attrs if n in aligned.actions},
+        native={n: aligned.native[n] for n in sorted(aligned.native)},
+        ft_window_mean=aligned.ft_window_mean,
+        ft_window_max_norm=aligned.ft_window_max_norm,
+    )
+    return as_read, attrs
+
+
 def read_aligned(path: Path) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]:
     """Read an aligned (or processed) episode back into containers plus per-stream attributes."""
     with h5py.File(path, "r") as f:
@@ -88,8 +127,7 @@ def read_aligned(path: Path) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]
         act: dict[str, AlignedStream] = {}
         attrs: dict[str, dict[str, Any]] = {}
         for name, g in f["streams"].items():
-            a = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
-            a = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in a.items()}
+            a = _stream_attrs(g)
             attrs[name] = a
             s = AlignedStream(
                 data=g["data"][()],

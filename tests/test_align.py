@@ -455,3 +455,36 @@ def test_images_and_actions_out_of_order_pick_the_right_arrival_row():
     np.testing.assert_array_equal(out.observations["rgb_primary"].data[:, 0, 0, 0], [0, 1, 2])
     np.testing.assert_array_equal(out.actions["joint_positions_cmd"].source_index, [0, 1, 1])
     np.testing.assert_array_equal(out.actions["joint_positions_cmd"].data, col(0, 1, 1))
+
+
+def test_aligned_as_read_is_what_read_aligned_gives(reference_rig, tmp_path):
+    """The chain hands the stages after align the episode it wrote (no read back): the same streams in the
+    same order, dtypes, values and attributes as reading the file gives; its arrays read-only."""
+    from tasks.processed_io import aligned_as_read, read_aligned, write_aligned
+    from tasks.raw_format import read_raw_episode
+
+    raw = read_raw_episode(sorted((reference_rig / "raw").glob("sess-*/*.h5"))[0])
+    aligned = align(raw, {}, control_hz=10, required=("joint_positions",), max_staleness_periods=2.0)
+    attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
+    path = tmp_path / "aligned.h5"
+    write_aligned(path, aligned, attrs)
+    mine, my_attrs = aligned_as_read(path, aligned)
+    back, back_attrs = read_aligned(path)
+
+    assert my_attrs == back_attrs and list(my_attrs) == list(back_attrs)
+    assert (mine.episode_id, mine.control_hz) == (back.episode_id, back.control_hz) and type(mine.control_hz) is float
+    for group in ("observations", "actions", "native"):
+        a, b = getattr(mine, group), getattr(back, group)
+        assert list(a) == list(b), group  # the file's order, not the aligner's
+        for name in a:
+            for field in ("data", "source_index", "staleness_ns", "valid", "timestamps_ns"):
+                if hasattr(b[name], field):
+                    x, y = getattr(a[name], field), getattr(b[name], field)
+                    assert x.dtype == y.dtype and x.shape == y.shape, (group, name, field)
+                    np.testing.assert_array_equal(x, y)
+                    assert not x.flags.writeable, (group, name, field)
+    assert len(mine.observations) >= 5 and "rgb_primary" in mine.observations
+    for field in ("timestamps_ns", "ft_window_mean", "ft_window_max_norm"):
+        np.testing.assert_array_equal(getattr(mine, field), getattr(back, field))
+    with pytest.raises(ValueError, match="read-only"):
+        mine.observations["rgb_primary"].data[0] = 0
