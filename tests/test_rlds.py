@@ -177,6 +177,21 @@ def export(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, di
     return root, data
 
 
+def test_a_build_leaves_nothing_in_the_temporary_folder(export, tmp_path, monkeypatch):
+    """TFDS makes a ``tmp*tfds`` folder in the temporary folder for every builder of an unprepared version
+    (to fetch its info from GCS, which is off) and never removes it; the export leaves none."""
+    import tempfile
+
+    root, _ = export
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    spec = spec_from_export(root, name="databuild_tmp", version="1.0.0")
+    ds_dir = write_rlds(root, tmp_path / "tfds", spec)
+    assert (ds_dir / "dataset_info.json").is_file()
+    assert sorted(scratch.iterdir()) == []
+
+
 @pytest.fixture(scope="module")
 def built(export, tmp_path_factory) -> dict[str, Any]:
     root, _ = export

@@ -119,13 +119,24 @@ def _disable_gcs() -> None:
     The installed tfds 4.9.10 ships with them off (``gcs_utils._is_gcs_disabled = True``); older
     releases had them on (off only on Windows), and a builder's constructor then probes
     ``gs://tfds-data/dataset_info/<name>``. There is no public switch, so the module flag is set.
+
+    With GCS off, ``DatasetInfo.initialize_from_bucket`` (what a builder's constructor calls for a
+    version not prepared yet) finds nothing to fetch, but first makes a ``/tmp/tmp*tfds`` directory
+    it never removes: one more per RLDS export, every night. It becomes a no-op here.
     """
     try:
+        from tensorflow_datasets.core import dataset_info
         from tensorflow_datasets.core.utils import gcs_utils
     except ImportError:  # pragma: no cover - layout of some other TFDS release
         return
     if hasattr(gcs_utils, "_is_gcs_disabled"):
         gcs_utils._is_gcs_disabled = True
+    if getattr(gcs_utils, "_is_gcs_disabled", False) and hasattr(dataset_info.DatasetInfo, "initialize_from_bucket"):
+        dataset_info.DatasetInfo.initialize_from_bucket = _nothing_in_the_bucket
+
+
+def _nothing_in_the_bucket(self: Any) -> None:
+    """``DatasetInfo.initialize_from_bucket`` with GCS off: there is no bucket to read."""
 
 
 class DatabuildRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):
