@@ -398,18 +398,21 @@ def _staggered(
 
     spawn = multiprocessing.get_context("spawn")
     gate = spawn.Event()
-    with (
-        ProcessPoolExecutor(1, mp_context=spawn) as first,
-        ProcessPoolExecutor(1, mp_context=spawn, initializer=_install_gate, initargs=(gate,)) as second,
-    ):
+    first = ProcessPoolExecutor(1, mp_context=spawn)
+    second = ProcessPoolExecutor(1, mp_context=spawn, initializer=_install_gate, initargs=(gate,))
+    try:
         hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
         hdf5 = first.submit(fn, hdf5_job, *args)
         rlds = second.submit(fn, rlds_job, *args)
         try:
             hdf5_result = hdf5.result()
         finally:
+            first.shutdown(wait=True)  # its process (torch's memory) is gone before tensorflow's grows
             gate.set()  # also when the HDF5 loader failed: the RLDS one must not wait forever
         out = {"hdf5": hdf5_result, "rlds": rlds.result()}
+    finally:
+        first.shutdown(wait=True)
+        second.shutdown(wait=True)
     return [out[loader] for loader, _ in jobs]
 
 

@@ -78,9 +78,11 @@ def make_episode(episode_id: str = "ep-0001", seconds: float = 2.0, image: int =
 def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any]:
     """A stand-in loader for ``tasks.verify._staggered`` (module level: spawned workers import it).
 
-    Appends ``<loader> <event> <time>`` lines to ``log``: the HDF5 one reads for 1 s (or fails);
-    the RLDS one says when it is set up and when the gate let it read.
+    Appends ``<loader> <event> <time>`` lines to ``log``: the HDF5 one gives its pid and reads for
+    1 s (or fails); the RLDS one says when it is set up, when the gate let it read, and whether the
+    HDF5 one's process was still there then.
     """
+    import os
     import time
     from pathlib import Path
 
@@ -94,6 +96,7 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
 
     note("started")
     if loader == "hdf5":
+        note(f"pid-{os.getpid()}")
         time.sleep(1.0)
         if fail:
             raise RuntimeError("hdf5 loader broke")
@@ -101,4 +104,11 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
     else:
         verify._await_gate()
         note("reading")
+        lines = (ln.split() for ln in Path(log).read_text().splitlines())
+        hdf5_pid = next(int(w[1].removeprefix("pid-")) for w in lines if w[1].startswith("pid-"))
+        try:
+            os.kill(hdf5_pid, 0)
+            note("hdf5-process-alive")
+        except ProcessLookupError:
+            note("hdf5-process-gone")
     return {"loader": loader, "targets": []}

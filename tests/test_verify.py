@@ -554,8 +554,8 @@ def test_staggered_loaders_give_the_result_of_one_process(export, rlds_dir, targ
 
 @pytest.mark.parametrize("fail", [False, True])
 def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_path, fail):
-    """The RLDS loader's process starts with the HDF5 one's but passes the gate only once that one is done;
-    when the HDF5 loader fails, its error is raised and the RLDS one is let go (nothing hangs)."""
+    """The RLDS loader's process starts with the HDF5 one's but passes the gate only once that one is done and
+    its process gone; when the HDF5 loader fails, its error is raised and the RLDS one is let go (nothing hangs)."""
     import threading
 
     from factories import staggered_probe
@@ -583,6 +583,7 @@ def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_p
     else:
         assert [r["loader"] for r in out["result"]] == ["rlds", "hdf5"]  # in the jobs' order
         assert when["rlds reading"] >= when["hdf5 done"]
+    assert "rlds hdf5-process-gone" in when  # its memory is freed before the RLDS loader's grows
 
 
 def test_rlds_ready_is_called_once_set_up_and_before_reading(rlds_dir, targets, results, monkeypatch):
