@@ -334,6 +334,7 @@ def assemble_dataset(
     root.mkdir(parents=True, exist_ok=True)
     staging = root / f".staging-{version}-{uuid.uuid4().hex[:8]}"
     staging.mkdir()
+    early: publish_mod.EarlyDigests | None = None
     try:
         consistency = {r["episode_id"]: consistency_metadata(r) for r in records if r.get("episode_id") in splits}
         exp = export_stage.export_episodes(records, splits, consistency, ctx, staging, rlds=(dataset, version))
@@ -342,6 +343,7 @@ def assemble_dataset(
         rlds_counts = export_stage.export_rlds(staging, ctx, dataset, version, keys, shapes, made)
         layouts = _export_layouts(staging, ctx, dataset, keys)
         rlds_key, rlds_episodes = rlds_counts.pop("key"), rlds_counts.pop("episode_keys")
+        early = publish_mod.EarlyDigests(staging)  # the exports' sha256 while the loaders run
         verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
         write_json_atomic(staging / "splits.json", result.to_json(ledger))
         previews = _copy_previews(records, staging)
@@ -405,10 +407,12 @@ def assemble_dataset(
                 f"(the previous version is intact), report in {failed_report}: " + " | ".join(failures)
             )
         publish_mod.write_manifest(
-            staging, ckey, {"dataset": dataset, "version": version}, workers=ctx.cfg.runner.max_workers
+            staging, ckey, {"dataset": dataset, "version": version}, workers=ctx.cfg.runner.max_workers, early=early
         )
         publish_mod.publish(staging, root / version)
     finally:
+        if early is not None:
+            early.cancel()
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return _finish(report, records, ctx)

@@ -105,14 +105,67 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_manifest(staging: Path, content_key: str, extra: dict[str, Any], workers: int = 2) -> dict[str, Any]:
+def _stamp(path: Path) -> tuple[int, int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns, st.st_ino
+
+
+class EarlyDigests:
+    """The sha256 of the files a staged version holds now, on one background thread, for :func:`write_manifest`.
+
+    Started when the exports are complete and before the verify loaders run: this process only
+    waits for them then, and the hashing fills the share of a core they leave idle. A file whose
+    size, mtime or inode differ by the time the manifest is written is hashed again there.
+    """
+
+    def __init__(self, staging: Path) -> None:
+        self._paths = sorted((p for p in staging.rglob("*") if p.is_file()), key=lambda p: -p.stat().st_size)
+        self._done: dict[Path, tuple[tuple[int, int, int], str]] = {}
+        self._stop = False
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="manifest-digests")
+        self._job = self._pool.submit(self._run)
+
+    def _run(self) -> None:
+        for p in self._paths:
+            if self._stop:
+                return
+            try:
+                before = _stamp(p)
+                digest = file_digest(p)
+                if _stamp(p) == before:
+                    self._done[p] = (before, digest)
+            except OSError:  # gone or replaced meanwhile: the manifest hashes what is there
+                continue
+
+    def known(self) -> dict[Path, tuple[tuple[int, int, int], str]]:
+        """Wait for the hashing; ``{path: ((size, mtime_ns, inode), sha256)}``."""
+        self._job.result()
+        self._pool.shutdown()
+        return dict(self._done)
+
+    def cancel(self) -> None:
+        """Stop after the file being hashed (the staged version is being discarded)."""
+        self._stop = True
+        self._pool.shutdown(wait=True)
+
+
+def write_manifest(
+    staging: Path, content_key: str, extra: dict[str, Any], workers: int = 2, early: EarlyDigests | None = None
+) -> dict[str, Any]:
     """``manifest.json``: every file's sha256 and size (relative paths), the content key, and ``extra``.
 
-    Files are hashed on ``workers`` threads (hashlib releases the GIL on large blocks).
+    Files are hashed on ``workers`` threads (hashlib releases the GIL on large blocks); those
+    ``early`` hashed already are not, unless they changed since.
     """
     paths = [p for p in sorted(staging.rglob("*")) if p.is_file() and p.name != MANIFEST]
+    known = early.known() if early is not None else {}
+
+    def digest(p: Path) -> str:
+        stamp, sha = known.get(p, (None, ""))
+        return sha if stamp == _stamp(p) else file_digest(p)
+
     with ThreadPoolExecutor(max(1, workers)) as pool:
-        digests = list(pool.map(file_digest, paths))
+        digests = list(pool.map(digest, paths))
     files = {
         p.relative_to(staging).as_posix(): {"sha256": d, "bytes": p.stat().st_size}
         for p, d in zip(paths, digests, strict=True)

@@ -93,3 +93,59 @@ def test_clean_leftovers_removes_only_what_killed_builds_leave(tmp_path: Path):
     assert all(p.exists() for p in keep)
     assert not any(p.exists() for p in gone)
     assert len(removed) == len(gone)
+
+
+def test_manifest_from_early_digests_hashes_only_what_changed_since(tmp_path: Path, monkeypatch):
+    """Digests taken while the loaders run are used for the files left as they were; a file rewritten,
+    replaced (same size, new inode) or added since is hashed when the manifest is written, and one
+    removed is not listed: the manifest equals the one hashing every file at the end."""
+    import os
+
+    from flows import publish as publish_mod
+
+    staging = tmp_path / ".staging-0.1.0"
+    files = {"a.bin": b"a" * 5000, "hdf5/train/e1.h5": b"e1" * 4000, "gone.txt": b"x", "same.bin": b"s" * 9}
+    for rel, data in files.items():
+        (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+        (staging / rel).write_bytes(data)
+    early = publish_mod.EarlyDigests(staging)
+    early.known()  # done hashing: what follows happens "after", as in a build
+    (staging / "a.bin").write_bytes(b"b" * 6000)  # rewritten
+    (staging / "tmp").write_bytes(b"t" * 9)
+    os.replace(staging / "tmp", staging / "same.bin")  # replaced: same size, new inode
+    (staging / "gone.txt").unlink()
+    (staging / "report.json").write_bytes(b"{}")  # written after the loaders
+
+    hashed: list[str] = []
+    real = publish_mod.file_digest
+    monkeypatch.setattr(publish_mod, "file_digest", lambda p: hashed.append(p.name) or real(p))
+    doc = write_manifest(staging, "k", {"version": "0.1.0"}, early=early)
+    assert sorted(hashed) == ["a.bin", "report.json", "same.bin"]  # e1.h5 came from the early digests
+    monkeypatch.setattr(publish_mod, "file_digest", real)
+    (staging / "manifest.json").unlink()
+    assert write_manifest(staging, "k", {"version": "0.1.0"}) == doc
+    assert sorted(doc["files"]) == ["a.bin", "hdf5/train/e1.h5", "report.json", "same.bin"]
+    assert doc["files"]["a.bin"]["sha256"] == hashlib.sha256(b"b" * 6000).hexdigest()
+
+
+def test_early_digests_survive_files_removed_under_them_and_stop_when_cancelled(tmp_path: Path):
+    """A verify failure discards the staged version while its files are being hashed: nothing raises,
+    and a cancelled hashing thread is finished once ``cancel`` returns."""
+    import shutil
+
+    from flows import publish as publish_mod
+
+    def staged(name: str) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(40):
+            (d / f"f{i}").write_bytes(bytes([i]) * 200_000)
+        return d
+
+    staging = staged("a")
+    early = publish_mod.EarlyDigests(staging)
+    shutil.rmtree(staging)
+    assert set(early.known()) <= {staging / f"f{i}" for i in range(40)}
+    early = publish_mod.EarlyDigests(staged("b"))
+    early.cancel()
+    assert early._job.done()
