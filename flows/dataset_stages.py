@@ -343,7 +343,8 @@ def assemble_dataset(
         rlds_counts = export_stage.export_rlds(staging, ctx, dataset, version, keys, shapes, made)
         layouts = _export_layouts(staging, ctx, dataset, keys)
         rlds_key, rlds_episodes = rlds_counts.pop("key"), rlds_counts.pop("episode_keys")
-        early = publish_mod.EarlyDigests(staging)  # the exports' sha256 while the loaders run
+        digest_memo = ctx.cache.root / "fingerprints"  # the linked cache entries' sha256, by inode
+        early = publish_mod.EarlyDigests(staging, digest_memo)  # the exports' sha256 while the loaders run
         verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
         write_json_atomic(staging / "splits.json", result.to_json(ledger))
         previews = _copy_previews(records, staging)
@@ -407,7 +408,12 @@ def assemble_dataset(
                 f"(the previous version is intact), report in {failed_report}: " + " | ".join(failures)
             )
         publish_mod.write_manifest(
-            staging, ckey, {"dataset": dataset, "version": version}, workers=ctx.cfg.runner.max_workers, early=early
+            staging,
+            ckey,
+            {"dataset": dataset, "version": version},
+            workers=ctx.cfg.runner.max_workers,
+            early=early,
+            memo_dir=digest_memo,
         )
         publish_mod.publish(staging, root / version)
     finally:

@@ -105,6 +105,35 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+#: Files smaller than this are always hashed (cheap); larger hard-linked ones are memoised on their inode.
+LINKED_MEMO_MIN_BYTES = 1 << 20
+
+
+def linked_digest(path: Path, memo_dir: Path | None = None) -> str:
+    """sha256 of a file; a large hard-linked one (a cache entry's, published by link) memoised on its inode.
+
+    A nightly version links the same cache entries as the last one (every unchanged episode's
+    HDF5 file and RLDS record), so its manifest hashes only what is new: the memo is
+    ``<memo_dir>/inode-<dev>-<ino>.json`` holding size, mtime and sha256, trusted only while size
+    and mtime are unchanged. A copy (another filesystem: one link) is hashed every time and adds no memo.
+    """
+    st = path.stat()
+    if memo_dir is None or st.st_nlink < 2 or st.st_size < LINKED_MEMO_MIN_BYTES:
+        return file_digest(path)
+    memo = memo_dir / f"inode-{st.st_dev}-{st.st_ino}.json"
+    stamp = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    try:
+        cached = json.loads(memo.read_text())
+        if {k: cached.get(k) for k in stamp} == stamp:
+            return str(cached["sha256"])
+    except (OSError, ValueError, KeyError):
+        pass
+    digest = file_digest(path)
+    memo_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(memo, {**stamp, "sha256": digest}, indent=None)
+    return digest
+
+
 def _stamp(path: Path) -> tuple[int, int, int]:
     st = path.stat()
     return st.st_size, st.st_mtime_ns, st.st_ino
@@ -118,7 +147,8 @@ class EarlyDigests:
     size, mtime or inode differ by the time the manifest is written is hashed again there.
     """
 
-    def __init__(self, staging: Path) -> None:
+    def __init__(self, staging: Path, memo_dir: Path | None = None) -> None:
+        self._memo_dir = memo_dir
         self._paths = sorted((p for p in staging.rglob("*") if p.is_file()), key=lambda p: -p.stat().st_size)
         self._done: dict[Path, tuple[tuple[int, int, int], str]] = {}
         self._stop = False
@@ -131,7 +161,7 @@ class EarlyDigests:
                 return
             try:
                 before = _stamp(p)
-                digest = file_digest(p)
+                digest = linked_digest(p, self._memo_dir)
                 if _stamp(p) == before:
                     self._done[p] = (before, digest)
             except OSError:  # gone or replaced meanwhile: the manifest hashes what is there
@@ -150,19 +180,24 @@ class EarlyDigests:
 
 
 def write_manifest(
-    staging: Path, content_key: str, extra: dict[str, Any], workers: int = 2, early: EarlyDigests | None = None
+    staging: Path,
+    content_key: str,
+    extra: dict[str, Any],
+    workers: int = 2,
+    early: EarlyDigests | None = None,
+    memo_dir: Path | None = None,
 ) -> dict[str, Any]:
     """``manifest.json``: every file's sha256 and size (relative paths), the content key, and ``extra``.
 
     Files are hashed on ``workers`` threads (hashlib releases the GIL on large blocks); those
-    ``early`` hashed already are not, unless they changed since.
+    ``early`` hashed already are not, unless they changed since; ``memo_dir``: see :func:`linked_digest`.
     """
     paths = [p for p in sorted(staging.rglob("*")) if p.is_file() and p.name != MANIFEST]
     known = early.known() if early is not None else {}
 
     def digest(p: Path) -> str:
         stamp, sha = known.get(p, (None, ""))
-        return sha if stamp == _stamp(p) else file_digest(p)
+        return sha if stamp == _stamp(p) else linked_digest(p, memo_dir)
 
     with ThreadPoolExecutor(max(1, workers)) as pool:
         digests = list(pool.map(digest, paths))

@@ -73,6 +73,14 @@ def test_first_build_publishes_a_version_with_a_manifest(base: dict):
     for rel, f in manifest["files"].items():
         assert f["sha256"] == file_digest(v / rel) and f["bytes"] == (v / rel).stat().st_size, rel
     assert manifest["content_key"] == rep["content_key"]
+    # the large files linked from cache entries have their digest memoised on their inode (the next version's
+    # manifest does not hash them again)
+    linked = [rel for rel in listed if (v / rel).stat().st_nlink > 1 and (v / rel).stat().st_size >= 1 << 20]
+    assert {Path(rel).parent.name for rel in linked} >= {"train", "0.1.0"}  # HDF5 episodes and RLDS records
+    for rel in linked:
+        st = (v / rel).stat()
+        memo = json.loads((out / "cache" / "fingerprints" / f"inode-{st.st_dev}-{st.st_ino}.json").read_text())
+        assert memo["sha256"] == manifest["files"][rel]["sha256"], rel
     assert rep["recomputed"] == {s: {"new input": 8} for s in PER_EPISODE}
     assert all(e["stages"]["align"]["why"] == ["new input: not in the previous build"] for e in rep["episodes"])
     assert len(list((out / "reports").glob("*.json"))) == 1

@@ -149,3 +149,41 @@ def test_early_digests_survive_files_removed_under_them_and_stop_when_cancelled(
     early = publish_mod.EarlyDigests(staged("b"))
     early.cancel()
     assert early._job.done()
+
+
+def test_linked_files_are_hashed_once_across_versions(tmp_path: Path, monkeypatch):
+    """A large file hard-linked into two staged versions (a cache entry's) is hashed for the first one only;
+    a copy (one link), a small file and a memo whose mtime no longer matches are hashed every time."""
+    import os
+
+    from flows import publish as publish_mod
+
+    memo = tmp_path / "fingerprints"
+    entry = tmp_path / "cache" / "e1.h5"
+    entry.parent.mkdir()
+    entry.write_bytes(b"h" * (publish_mod.LINKED_MEMO_MIN_BYTES + 1))
+    hashed: list[str] = []
+    real = publish_mod.file_digest
+    monkeypatch.setattr(publish_mod, "file_digest", lambda p: hashed.append(p.parent.name + "/" + p.name) or real(p))
+
+    def stage(version: str) -> Path:
+        d = tmp_path / f".staging-{version}"
+        (d / "hdf5").mkdir(parents=True)
+        os.link(entry, d / "hdf5" / "e1.h5")
+        (d / "copy.bin").write_bytes(b"c" * (publish_mod.LINKED_MEMO_MIN_BYTES + 1))
+        (d / "stats.json").write_bytes(b"{}")
+        return d
+
+    first = write_manifest(stage("0.1.0"), "k1", {}, memo_dir=memo)
+    assert sorted(hashed) == [".staging-0.1.0/copy.bin", ".staging-0.1.0/stats.json", "hdf5/e1.h5"]
+    assert [p.name for p in memo.iterdir()] == [f"inode-{entry.stat().st_dev}-{entry.stat().st_ino}.json"]
+    hashed.clear()
+    second = write_manifest(stage("0.1.1"), "k2", {}, memo_dir=memo)
+    assert sorted(hashed) == [".staging-0.1.1/copy.bin", ".staging-0.1.1/stats.json"]  # the linked one: memo
+    assert second["files"]["hdf5/e1.h5"] == first["files"]["hdf5/e1.h5"]
+    assert first["files"]["hdf5/e1.h5"]["sha256"] == hashlib.sha256(entry.read_bytes()).hexdigest()
+    hashed.clear()
+    os.utime(entry, ns=(0, 0))  # same inode and size, other mtime: the memo is not trusted
+    third = write_manifest(stage("0.1.2"), "k3", {}, memo_dir=memo)
+    assert third["files"]["hdf5/e1.h5"] == first["files"]["hdf5/e1.h5"]
+    assert "hdf5/e1.h5" in hashed
