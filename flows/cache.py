@@ -49,27 +49,37 @@ def key_parts(key: str) -> dict[str, Any] | None:
     return _PARTS.get(key)
 
 
-def file_sha256(path: Path, memo_dir: Path | None = None) -> str:
-    """sha256 of a file's bytes, memoised on (path, size, mtime, inode) so nightly rebuilds skip re-hashing."""
-    st = path.stat()
-    stamp = {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "ino": st.st_ino}
-    memo = None
-    if memo_dir is not None:
-        memo = memo_dir / (hashlib.sha256(stamp["path"].encode()).hexdigest() + ".json")
+def file_digest(path: Path) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def memoised_sha256(path: Path, memo: Path | None, stamp: dict[str, Any]) -> str:
+    """sha256 of ``path``: from the JSON ``memo`` when it holds ``stamp``, else hashed (and the memo written)."""
+    if memo is not None:
         try:
             cached = json.loads(memo.read_text())
             if {k: cached.get(k) for k in stamp} == stamp:
                 return str(cached["sha256"])
         except (OSError, ValueError, KeyError):
             pass
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    digest = h.hexdigest()
+    digest = file_digest(path)
     if memo is not None:
+        memo.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(memo, {**stamp, "sha256": digest}, indent=None)
     return digest
+
+
+def file_sha256(path: Path, memo_dir: Path | None = None) -> str:
+    """sha256 of a file's bytes, memoised on (path, size, mtime, inode) so nightly rebuilds skip re-hashing."""
+    st = path.stat()
+    stamp = {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "ino": st.st_ino}
+    memo = None if memo_dir is None else memo_dir / (hashlib.sha256(stamp["path"].encode()).hexdigest() + ".json")
+    return memoised_sha256(path, memo, stamp)
 
 
 class StageCache:

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -25,6 +24,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from flows.cache import file_digest as file_digest  # re-exported: readers check a manifest with it
+from flows.cache import memoised_sha256
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 
 LATEST = "LATEST"
@@ -96,15 +97,6 @@ def choose_version(root: Path, configured: str, content_key: str, *, explicit: b
     return f"{major}.{minor}.{patch + 1}", False
 
 
-def file_digest(path: Path) -> str:
-    """sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 #: Files smaller than this are always hashed (cheap); larger hard-linked ones are memoised on their inode.
 LINKED_MEMO_MIN_BYTES = 1 << 20
 
@@ -118,20 +110,9 @@ def linked_digest(path: Path, memo_dir: Path | None = None) -> str:
     and mtime are unchanged. A copy (another filesystem: one link) is hashed every time and adds no memo.
     """
     st = path.stat()
-    if memo_dir is None or st.st_nlink < 2 or st.st_size < LINKED_MEMO_MIN_BYTES:
-        return file_digest(path)
-    memo = memo_dir / f"inode-{st.st_dev}-{st.st_ino}.json"
-    stamp = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
-    try:
-        cached = json.loads(memo.read_text())
-        if {k: cached.get(k) for k in stamp} == stamp:
-            return str(cached["sha256"])
-    except (OSError, ValueError, KeyError):
-        pass
-    digest = file_digest(path)
-    memo_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(memo, {**stamp, "sha256": digest}, indent=None)
-    return digest
+    linked = memo_dir is not None and st.st_nlink > 1 and st.st_size >= LINKED_MEMO_MIN_BYTES
+    memo = memo_dir / f"inode-{st.st_dev}-{st.st_ino}.json" if linked and memo_dir is not None else None
+    return memoised_sha256(path, memo, {"size": st.st_size, "mtime_ns": st.st_mtime_ns})
 
 
 def _stamp(path: Path) -> tuple[int, int, int]:

@@ -116,12 +116,14 @@ def test_manifest_from_early_digests_hashes_only_what_changed_since(tmp_path: Pa
     (staging / "gone.txt").unlink()
     (staging / "report.json").write_bytes(b"{}")  # written after the loaders
 
+    from flows import cache
+
     hashed: list[str] = []
-    real = publish_mod.file_digest
-    monkeypatch.setattr(publish_mod, "file_digest", lambda p: hashed.append(p.name) or real(p))
+    real = cache.file_digest
+    monkeypatch.setattr(cache, "file_digest", lambda p: hashed.append(p.name) or real(p))
     doc = write_manifest(staging, "k", {"version": "0.1.0"}, early=early)
     assert sorted(hashed) == ["a.bin", "report.json", "same.bin"]  # e1.h5 came from the early digests
-    monkeypatch.setattr(publish_mod, "file_digest", real)
+    monkeypatch.setattr(cache, "file_digest", real)
     (staging / "manifest.json").unlink()
     assert write_manifest(staging, "k", {"version": "0.1.0"}) == doc
     assert sorted(doc["files"]) == ["a.bin", "hdf5/train/e1.h5", "report.json", "same.bin"]
@@ -162,9 +164,11 @@ def test_linked_files_are_hashed_once_across_versions(tmp_path: Path, monkeypatc
     entry = tmp_path / "cache" / "e1.h5"
     entry.parent.mkdir()
     entry.write_bytes(b"h" * (publish_mod.LINKED_MEMO_MIN_BYTES + 1))
+    from flows import cache
+
     hashed: list[str] = []
-    real = publish_mod.file_digest
-    monkeypatch.setattr(publish_mod, "file_digest", lambda p: hashed.append(p.parent.name + "/" + p.name) or real(p))
+    real = cache.file_digest
+    monkeypatch.setattr(cache, "file_digest", lambda p: hashed.append(p.parent.name + "/" + p.name) or real(p))
 
     def stage(version: str) -> Path:
         d = tmp_path / f".staging-{version}"
