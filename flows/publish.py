@@ -110,8 +110,8 @@ def linked_digest(path: Path, memo_dir: Path | None = None) -> str:
     and mtime are unchanged. A copy (another filesystem: one link) is hashed every time and adds no memo.
     """
     st = path.stat()
-    linked = memo_dir is not None and st.st_nlink > 1 and st.st_size >= LINKED_MEMO_MIN_BYTES
-    memo = memo_dir / f"inode-{st.st_dev}-{st.st_ino}.json" if linked and memo_dir is not None else None
+    linked = st.st_nlink > 1 and st.st_size >= LINKED_MEMO_MIN_BYTES
+    memo = memo_dir / f"inode-{st.st_dev}-{st.st_ino}.json" if memo_dir is not None and linked else None
     return memoised_sha256(path, memo, {"size": st.st_size, "mtime_ns": st.st_mtime_ns})
 
 

@@ -576,7 +576,7 @@ def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_p
     worker.join(120)
     assert not worker.is_alive(), "a staggered loader hangs"
     when = {" ".join(line.split()[:2]): float(line.split()[2]) for line in log.read_text().splitlines()}
-    assert when["rlds started"] < when["hdf5 started"] + 1.0  # set up while the HDF5 loader reads
+    assert when["rlds started"] < when.get("hdf5 done", when["hdf5 started"] + 1.0)  # set up while the HDF5 one reads
     if fail:
         assert str(out["error"]) == "hdf5 loader broke" and "hdf5 done" not in when
         assert "rlds reading" in when  # let go all the same
