@@ -9,12 +9,25 @@ the HDF5 writer deflates each frame once (:meth:`Deflated.add`, written with
 
 A stream is looked up by the very bytes it compresses, so a hit is always
 ``zlib.compress(data, level)``: whatever reaches :meth:`compress`, the result is the one
-compressing would give. Nothing here depends on which frames were added.
+compressing would give. Nothing here depends on which frames were added. :meth:`keep` takes a
+stream made earlier (a processed file's chunk, written by :func:`write_frames` at the same level):
+the same bytes, made by the same call.
+
+:func:`write_frames` is the one writer of per-frame gzip chunks (processed camera stacks and the
+HDF5 export's), so that a chunk is always ``zlib.compress(frame, level)``.
 """
 
 from __future__ import annotations
 
 import zlib
+
+import h5py
+import numpy as np
+from h5py._objects import phil
+
+# h5py 3.14 (the newest tensorflow 2.21 allows) runs read_direct_chunk/write_direct_chunk without
+# its global lock, unlike every other call: two threads writing chunks crash the process
+# (h5py/h5py#2764, merged after 3.14). Take the lock h5py's own calls take.
 
 
 class Deflated:
@@ -33,6 +46,10 @@ class Deflated:
             stream = self._streams[data] = zlib.compress(data, self.level)
         return stream
 
+    def keep(self, data: bytes, stream: bytes) -> None:
+        """Keep ``stream``, made by ``zlib.compress(data, level)`` earlier (a chunk :func:`write_frames` wrote)."""
+        self._streams[data] = stream
+
     def compress(self, data: bytes) -> bytes:
         """``zlib.compress(data, level)``: the stream kept for these bytes, else compressed now (not kept)."""
         stream = self._streams.get(data)
@@ -40,3 +57,37 @@ class Deflated:
 
     def __len__(self) -> int:
         return len(self._streams)
+
+
+def create_frames(group: h5py.Group, name: str, shape: tuple[int, ...], dtype: np.dtype, level: int) -> h5py.Dataset:
+    """An empty (T, ...) frame stack, one frame per chunk, gzip at ``level`` (filled by :func:`write_frames`)."""
+    return group.create_dataset(
+        name, shape=shape, dtype=np.dtype(dtype).newbyteorder("<"), chunks=(1, *shape[1:]),
+        compression="gzip", compression_opts=int(level),
+    )  # fmt: skip
+
+
+def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflated | None = None) -> None:
+    """Each frame as one gzip chunk deflated here: what HDF5's deflate filter stores, a zlib stream of its bytes.
+
+    ``ds`` is a stack made by :func:`create_frames` at ``level``; the streams are kept in ``keep``
+    when given (the RLDS record of the same frames takes them from there).
+    """
+    frames = np.ascontiguousarray(frames, dtype=frames.dtype.newbyteorder("<"))
+    for t in range(frames.shape[0]):
+        data = frames[t].tobytes()
+        stream = zlib.compress(data, level) if keep is None else keep.add(data)
+        put_chunk(ds, t, stream)
+
+
+def put_chunk(ds: h5py.Dataset, t: int, stream: bytes) -> None:
+    """Store ``stream`` as frame ``t``'s chunk of a one-frame-per-chunk stack, as it is (filters applied)."""
+    with phil:
+        ds.id.write_direct_chunk((t, *(0,) * (ds.ndim - 1)), stream)
+
+
+def get_chunk(ds: h5py.Dataset, t: int) -> tuple[int, bytes]:
+    """Frame ``t``'s chunk of a one-frame-per-chunk stack as stored: (filter mask, bytes); mask 0: filters applied."""
+    with phil:
+        mask, chunk = ds.id.read_direct_chunk((t, *(0,) * (ds.ndim - 1)))
+    return int(mask), bytes(chunk)

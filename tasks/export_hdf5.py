@@ -1,7 +1,11 @@
 """The contract's HDF5 export (contract 2.2): one aligned episode per file, generated from the spec.
 
 Images and depth are resized to the spec's ``export_size`` here, once, so the RLDS export (built
-from these files) carries bit-identical frames. One modality is in memory at a time.
+from these files) carries bit-identical frames. One modality is in memory at a time. A stack
+already at its export size, dtype and gzip level (a rig that records at the export's resolution:
+the processed file's chunks are ``zlib.compress(frame, 4)``, :mod:`tasks.processed_io`) is copied
+chunk by chunk, not deflated again; its frames are inflated only for the statistics and the
+RLDS record.
 """
 
 from __future__ import annotations
@@ -17,13 +21,13 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import Deflated
+from tasks.deflate import Deflated, create_frames, get_chunk, put_chunk, write_frames
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
 from tasks.vocab import EXPORT_FORMAT, ModalityKind
 
-STAGE_VERSION = 3  # 3: frames resized to the spec's export_size
+STAGE_VERSION = 4  # 3: frames resized to the spec's export_size; 4: every frame stack written by write_frames
 
 
 def dataset_shapes(processed: list[Path], spec: ModalitySpec) -> dict[str, tuple[int, ...]]:
@@ -116,20 +120,24 @@ def write_export_episode(
             present = key in src
             if m.name not in shapes:
                 continue  # no episode of the dataset has it: nothing to zero-fill against
-            shape = (T, *shapes[m.name])
-            if present:
-                data = resize_frames(src[key][()], m.export_size, depth=m.kind == ModalityKind.DEPTH)
+            shape, dtype = (T, *shapes[m.name]), _dtype(m.kind, m.dtype)
+            framed = len(shape) >= 3 and T > 0  # one frame per chunk
+            if present and framed and _copyable(src[key], shape, dtype, gzip_level):
+                ds = create_frames(obs, m.name, shape, dtype, gzip_level)
+                data = _copy_frames(src[key], ds, deflated if m.kind == ModalityKind.DEPTH else None)
             else:
-                data = np.zeros(shape, _dtype(m.kind, m.dtype))
-            data = data.astype(_dtype(m.kind, m.dtype), copy=False)
-            if data.shape != shape:
-                raise ValueError(f"{processed.name}: {m.name} exports as {data.shape}, the dataset as {shape}")
-            chunks = (1, *shape[1:]) if len(shape) >= 3 and T > 0 else None
-            if m.kind == ModalityKind.DEPTH and chunks is not None:
-                ds = obs.create_dataset(m.name, shape=shape, dtype=data.dtype, chunks=chunks, **comp)
-                _write_deflated(ds, data, gzip_level, deflated)
-            else:
-                ds = obs.create_dataset(m.name, data=data, chunks=chunks, **comp)
+                if present:
+                    data = resize_frames(src[key][()], m.export_size, depth=m.kind == ModalityKind.DEPTH)
+                else:
+                    data = np.zeros(shape, dtype)
+                data = data.astype(dtype, copy=False)
+                if data.shape != shape:
+                    raise ValueError(f"{processed.name}: {m.name} exports as {data.shape}, the dataset as {shape}")
+                if framed:
+                    ds = create_frames(obs, m.name, shape, dtype, gzip_level)
+                    write_frames(ds, data, gzip_level, deflated if m.kind == ModalityKind.DEPTH else None)
+                else:
+                    ds = obs.create_dataset(m.name, data=data, **comp)
             see(m.name, data, present)
             del data
             ds.attrs["units"] = m.units
@@ -152,17 +160,37 @@ def write_export_episode(
         f.create_dataset("metadata", data=json.dumps(meta, sort_keys=True), dtype=h5py.string_dtype())
 
 
-def _write_deflated(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflated | None) -> None:
-    """Each frame as one gzip chunk deflated here (what HDF5's deflate filter stores: a zlib stream of its bytes).
+def _copyable(src: h5py.Dataset, shape: tuple[int, ...], dtype: np.dtype, level: int) -> bool:
+    """Whether ``src``'s chunks are the export's as they are: same shape and dtype, one frame per chunk, gzip only."""
+    return (
+        src.shape == shape
+        and src.dtype == np.dtype(dtype).newbyteorder("<")
+        and src.chunks == (1, *shape[1:])
+        and src.compression == "gzip"
+        and src.compression_opts == level
+        and not src.shuffle
+        and not src.fletcher32
+        and src.scaleoffset is None
+    )
 
-    The streams are kept in ``keep`` when given, for the RLDS record of the same frames.
+
+def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) -> np.ndarray:
+    """Copy ``src``'s gzip chunks into ``dst`` as they are; returns the frames, inflated from those chunks.
+
+    ``keep`` gets each chunk as the stream of its frame (the RLDS record's depth tensors). A chunk
+    stored without its filter (HDF5 may skip an optional one) is deflated here.
     """
-    frames = np.ascontiguousarray(frames, dtype=frames.dtype.newbyteorder("<"))
-    origin = (0,) * (frames.ndim - 1)
-    for t in range(frames.shape[0]):
-        data = frames[t].tobytes()
-        stream = zlib.compress(data, level) if keep is None else keep.add(data)
-        ds.id.write_direct_chunk((t, *origin), stream)
+    frames = np.empty(src.shape, src.dtype)
+    level = int(src.compression_opts)
+    for t in range(src.shape[0]):
+        mask, chunk = get_chunk(src, t)
+        data = chunk if mask else zlib.decompress(chunk)
+        frames[t] = np.frombuffer(data, src.dtype).reshape(src.shape[1:])
+        stream = zlib.compress(data, level) if mask else chunk
+        if keep is not None:
+            keep.keep(data, stream)
+        put_chunk(dst, t, stream)
+    return frames
 
 
 def present_modalities(processed: Path) -> tuple[str, ...]:

@@ -17,11 +17,14 @@ import h5py
 import numpy as np
 
 from tasks.atomic import atomic_path
+from tasks.deflate import create_frames, write_frames
 from tasks.episode import AlignedEpisode, AlignedStream, NativeStream
 from tasks.vocab import PROCESSED_FORMAT, StreamKind
 
 ALIGNED_FORMAT = "aligned-episode/1"
-_IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 1}
+#: gzip level of the camera and depth stacks: the HDF5 export's default (``export.gzip_level``), so that
+#: a frame already at its export size goes into the export as the chunk it is (not deflated again)
+IMAGE_GZIP_LEVEL = 4
 
 
 def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
@@ -34,11 +37,13 @@ def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
             obj.attrs[k] = v
 
 
-def put_array(group: h5py.Group, name: str, data: np.ndarray, **kw: Any) -> h5py.Dataset:
-    """Create a dataset, chunked per frame and compressed when it is an image stack."""
+def put_array(group: h5py.Group, name: str, data: np.ndarray) -> h5py.Dataset:
+    """Create a dataset; an image stack one frame per chunk, each ``zlib.compress(frame, IMAGE_GZIP_LEVEL)``."""
     if data.ndim >= 3 and data.shape[0] > 0:
-        kw = {**_IMAGE_COMPRESSION, "chunks": (1, *data.shape[1:]), **kw}
-    return group.create_dataset(name, data=data, **kw)
+        ds = create_frames(group, name, data.shape, data.dtype, IMAGE_GZIP_LEVEL)
+        write_frames(ds, data, IMAGE_GZIP_LEVEL)
+        return ds
+    return group.create_dataset(name, data=data)
 
 
 def put_json(f: h5py.File, name: str, obj: Any) -> None:

@@ -318,3 +318,67 @@ def test_failing_target_fails_the_build_and_publishes_nothing(world: dict, tmp_p
     assert not (published / failed["version"]).exists()
     assert not failed["verify"]["passed"]
     assert [t["passed"] for t in failed["verify"]["targets"] if t["target"] == "rt2"] == [True, True]
+
+
+def _processed_reference_episode(reference_rig: Path, out: Path) -> Path:
+    """The reference rig's episode with all three cameras, through every per-episode stage (no Prefect)."""
+    from flows import episode_stages
+    from flows.build import run_episode
+    from flows.context import load_context
+
+    ctx = load_context(reference_rig / "raw", reference_rig / "calib", out, TEST_PIPELINE)
+    raw = next(p for p in sorted((reference_rig / "raw").glob("sess-*/*.h5")) if p.stem == "ref7-e0016")
+    rec = run_episode(episode_stages.new_record(ctx.raw_root, raw), ctx)
+    assert rec["status"] == "ok", rec
+    return Path(rec["paths"]["processed"])
+
+
+def _chunks(ds: h5py.Dataset) -> list[bytes]:
+    origin = (0,) * (ds.ndim - 1)
+    return [ds.id.read_direct_chunk((t, *origin))[1] for t in range(ds.shape[0])]
+
+
+def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: Path, tmp_path: Path, monkeypatch):
+    """The reference rig records at the export's sizes (256x256, wrist 128x128): the processed file's camera
+    and depth chunks are ``zlib.compress(frame, 4)`` and go into the export as they are, no frame deflated
+    again; the RLDS record's depth streams are those chunks. At another gzip level every frame is deflated."""
+    from tasks.deflate import Deflated
+    from tasks.export_hdf5 import dataset_shapes, write_export_episode
+
+    processed = _processed_reference_episode(reference_rig, tmp_path / "out")
+    cams = ("rgb_primary", "rgb_wrist", "depth_primary")
+    with h5py.File(processed, "r") as p:
+        frames = {c: p[f"streams/{c}/data"][()] for c in cams}
+        stored = {c: _chunks(p[f"streams/{c}/data"]) for c in cams}
+    for c in cams:
+        assert frames[c].shape[1:3] == tuple(next(m for m in SPEC.modalities if m.name == c).export_size)
+        assert stored[c] == [zlib.compress(f.tobytes(), 4) for f in frames[c]]
+    shapes = dataset_shapes([processed], SPEC)
+    sizes = {frames[c][0].nbytes for c in cams}
+    deflated_frames: list[int] = []
+    real = zlib.compress
+
+    def counting(data, level=-1):
+        if len(data) in sizes:
+            deflated_frames.append(level)
+        return real(data, level)
+
+    monkeypatch.setattr(zlib, "compress", counting)
+    for level, copied in ((4, True), (5, False)):
+        deflated_frames.clear()
+        keep = Deflated(level)
+        out = tmp_path / f"export-{level}.h5"
+        write_export_episode(out, processed, SPEC, shapes, extra_metadata={}, gzip_level=level, deflated=keep)
+        T = frames["rgb_primary"].shape[0]
+        assert deflated_frames == ([] if copied else [level] * (3 * T))
+        with h5py.File(out, "r") as x:
+            for c in cams:
+                ds = x[f"observations/{c}"]
+                assert (ds.compression, ds.compression_opts, ds.chunks) == ("gzip", level, (1, *ds.shape[1:]))
+                np.testing.assert_array_equal(ds[()], frames[c].astype(ds.dtype))
+                want = stored[c] if copied else [real(f.tobytes(), level) for f in frames[c]]
+                assert _chunks(ds) == want, c
+        assert len(keep) == T  # the depth frames' streams, for the RLDS record
+        assert [keep.compress(f.tobytes()) for f in frames["depth_primary"]] == (
+            stored["depth_primary"] if copied else [real(f.tobytes(), level) for f in frames["depth_primary"]]
+        )
