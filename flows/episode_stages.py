@@ -287,7 +287,13 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
         return rec
     t0 = time.perf_counter()
     cal = _calib_inputs(rec, ctx, Stage.ALIGN)
-    inputs = {"ingest": _key_of(rec, Stage.INGEST), "required": list(ctx.spec.required), **cal}
+    # a camera recorded at its export size is stored at the export's gzip level (the export copies its chunks)
+    sizes = {
+        m.name: None if m.export_size is None else list(m.export_size)
+        for m in ctx.spec.modalities
+        if m.kind in (ModalityKind.RGB, ModalityKind.DEPTH)
+    }
+    inputs = {"ingest": _key_of(rec, Stage.INGEST), "required": list(ctx.spec.required), "export_sizes": sizes, **cal}
     key = stage_key(Stage.ALIGN.value, align_mod.STAGE_VERSION, ctx.cfg.slice("alignment"), inputs)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -305,7 +311,7 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
         except align_mod.AlignError as exc:
             return {}, {"error": str(exc)}
         attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
-        write_aligned(d / "aligned.h5", aligned, attrs)
+        write_aligned(d / "aligned.h5", aligned, attrs, export_sizes=sizes)
         if memo is not None:  # the later stages see what they would read back, without reading it
             memo["aligned"] = aligned_as_read(d / "aligned.h5", aligned)
         return {"aligned": "aligned.h5"}, {"steps": int(aligned.timestamps_ns.shape[0])}

@@ -10,6 +10,7 @@ and the JSON records ``/metadata``, ``/validation``, ``/provenance``.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,22 @@ from tasks.episode import AlignedEpisode, AlignedStream, NativeStream
 from tasks.vocab import PROCESSED_FORMAT, StreamKind
 
 ALIGNED_FORMAT = "aligned-episode/1"
-#: gzip level of the camera and depth stacks: the HDF5 export's default (``export.gzip_level``), so that
-#: a frame already at its export size goes into the export as the chunk it is (not deflated again)
-IMAGE_GZIP_LEVEL = 4
+#: gzip level of a camera or depth stack recorded at its export size: the HDF5 export's default
+#: (``export.gzip_level``), so its chunks go into the export as they are (not deflated again)
+EXPORT_SIZE_GZIP_LEVEL = 4
+#: gzip level of any other frame stack (the export resizes it, then deflates it anyway): the cheapest
+FRAME_GZIP_LEVEL = 1
+
+
+def frame_level(name: str, shape: tuple[int, ...], export_sizes: Mapping[str, Sequence[int] | None]) -> int:
+    """The gzip level a (T, H, W[, C]) stack is stored at: 4 when it is at its modality's export size, else 1.
+
+    ``export_sizes``: each camera and depth modality's ``export_size`` (None: exported at its own size).
+    """
+    if name not in export_sizes:
+        return FRAME_GZIP_LEVEL
+    size = export_sizes[name]
+    return EXPORT_SIZE_GZIP_LEVEL if size is None or tuple(shape[1:3]) == tuple(size) else FRAME_GZIP_LEVEL
 
 
 def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
@@ -37,11 +51,11 @@ def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
             obj.attrs[k] = v
 
 
-def put_array(group: h5py.Group, name: str, data: np.ndarray) -> h5py.Dataset:
-    """Create a dataset; an image stack one frame per chunk, each ``zlib.compress(frame, IMAGE_GZIP_LEVEL)``."""
+def put_array(group: h5py.Group, name: str, data: np.ndarray, level: int = FRAME_GZIP_LEVEL) -> h5py.Dataset:
+    """Create a dataset; an image stack one frame per chunk, each ``zlib.compress(frame, level)``."""
     if data.ndim >= 3 and data.shape[0] > 0:
-        ds = create_frames(group, name, data.shape, data.dtype, IMAGE_GZIP_LEVEL)
-        write_frames(ds, data, IMAGE_GZIP_LEVEL)
+        ds = create_frames(group, name, data.shape, data.dtype, level)
+        write_frames(ds, data, level)
         return ds
     return group.create_dataset(name, data=data)
 
@@ -59,8 +73,17 @@ def get_json(f: h5py.File, name: str) -> Any:
     return json.loads(raw.decode("utf-8") if isinstance(raw, bytes) else raw)
 
 
-def write_aligned(path: Path, aligned: AlignedEpisode, stream_attrs: dict[str, dict[str, Any]]) -> None:
-    """Write an aligned episode atomically; ``stream_attrs`` carries each stream's raw attributes."""
+def write_aligned(
+    path: Path,
+    aligned: AlignedEpisode,
+    stream_attrs: dict[str, dict[str, Any]],
+    export_sizes: Mapping[str, Sequence[int] | None] | None = None,
+) -> None:
+    """Write an aligned episode atomically; ``stream_attrs`` carries each stream's raw attributes.
+
+    ``export_sizes`` (the camera and depth modalities' ``export_size``) sets each frame stack's gzip
+    level (:func:`frame_level`); without it every stack is stored at level 1.
+    """
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["format"] = ALIGNED_FORMAT
         f.attrs["episode_id"] = aligned.episode_id
@@ -71,7 +94,7 @@ def write_aligned(path: Path, aligned: AlignedEpisode, stream_attrs: dict[str, d
             for name, s in group.items():
                 g = streams.create_group(name)
                 _put_attrs(g, {**stream_attrs.get(name, {}), "kind": kind.value})
-                put_array(g, "data", s.data)
+                put_array(g, "data", s.data, frame_level(name, s.data.shape, export_sizes or {}))
                 g.create_dataset("staleness_ns", data=s.staleness_ns)
                 g.create_dataset("valid", data=s.valid)
                 g.create_dataset("source_index", data=s.source_index)

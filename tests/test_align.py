@@ -488,3 +488,16 @@ def test_aligned_as_read_is_what_read_aligned_gives(reference_rig, tmp_path):
         np.testing.assert_array_equal(getattr(mine, field), getattr(back, field))
     with pytest.raises(ValueError, match="read-only"):
         mine.observations["rgb_primary"].data[0] = 0
+
+
+def test_frame_level_is_the_exports_only_for_a_stack_at_its_export_size():
+    """A camera recorded at its export size (or exported at its own size) is stored at gzip 4, others at 1."""
+    from tasks.processed_io import frame_level
+
+    sizes = {"rgb_primary": [256, 256], "depth_primary": [256, 256], "rgb_wrist": None}
+    assert frame_level("rgb_primary", (58, 256, 256, 3), sizes) == 4
+    assert frame_level("depth_primary", (58, 256, 256), sizes) == 4
+    assert frame_level("rgb_primary", (58, 480, 640, 3), sizes) == 1
+    assert frame_level("depth_primary", (58, 96, 96), sizes) == 1
+    assert frame_level("rgb_wrist", (58, 100, 120, 3), sizes) == 4
+    assert frame_level("rgb_side", (58, 256, 256, 3), sizes) == 1 and frame_level("rgb_primary", (1, 256, 256, 3), {}) == 1

@@ -338,6 +338,20 @@ def _chunks(ds: h5py.Dataset) -> list[bytes]:
     return [ds.id.read_direct_chunk((t, *origin))[1] for t in range(ds.shape[0])]
 
 
+def test_frames_not_at_the_export_size_are_stored_at_gzip_1_and_deflated_by_the_export(world: dict):
+    """The 32-px simulated cameras are resized by the export: the processed stacks are at the cheapest level
+    (1), the export's frames are deflated at its own (4)."""
+    ep = world["first"]["report"]["episodes"][0]
+    processed = world["out"] / "processed" / f"{ep['episode_id']}.h5"
+    with h5py.File(processed, "r") as p, h5py.File(world["export"] / "hdf5" / ep["split"] / processed.name) as x:
+        for c in ("rgb_primary", "rgb_wrist", "depth_primary"):
+            src, out = p[f"streams/{c}/data"], x[f"observations/{c}"]
+            assert src.shape[1:3] != out.shape[1:3]
+            assert (src.compression_opts, src.chunks) == (1, (1, *src.shape[1:]))
+            frames = out[()]
+            assert _chunks(out) == [zlib.compress(f.tobytes(), 4) for f in frames]
+
+
 def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: Path, tmp_path: Path, monkeypatch):
     """The reference rig records at the export's sizes (256x256, wrist 128x128): the processed file's camera
     and depth chunks are ``zlib.compress(frame, 4)`` and go into the export as they are, no frame deflated
