@@ -111,7 +111,8 @@ def child_build(raw: Path, calib: Path, out: Path) -> None:
         t0 = time.perf_counter()
         rep = run_build(raw, calib, out, DEFAULT_PIPELINE)
         wall = time.perf_counter() - t0
-    print(json.dumps({"wall": wall, "stages": rep["stages"], "summary": rep["summary"], **mem.peak}))
+    result = {"wall": wall, "stages": rep["stages"], "summary": rep["summary"], "timing": rep["timing"], **mem.peak}
+    print(json.dumps(result))
 
 
 def _exported(stream: Any, control_hz: int) -> np.ndarray:
@@ -215,6 +216,7 @@ def main() -> None:
     print(f"{args.episodes} episodes at {args.image_size} px, {raw_mb:.1f} MB raw (export size: conf/modalities.yaml)")
     print(f"cold build           {big['wall']:8.1f} s  {args.episodes / big['wall']:6.2f} episodes/s  "
           f"{raw_mb / big['wall']:6.2f} MB/s raw  ({big['summary']})")  # fmt: skip
+    print(f"  per-episode fan-out {big['timing']['episodes_s']:7.1f} s  (every per-episode stage, on the task runner)")
     for name in ("ingest", "align", "export_hdf5", "export_rlds", "verify"):
         s = stages.get(name, {}).get("seconds", 0.0)
         print(f"  {name:18s} {s:8.1f} s  {s / stage_s:6.1%} of stage seconds")

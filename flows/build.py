@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import os
 import socket
 import time
@@ -92,10 +91,8 @@ def assemble_task(
     )
 
 
-def _batches(items: list[Any], sizes: list[int]) -> list[list[Any]]:
-    """``items`` cut in order into consecutive batches of ``sizes``."""
-    ends = list(itertools.accumulate(sizes))
-    return [items[end - n : end] for n, end in zip(sizes, ends, strict=True)]
+def _batches(items: list[Any], size: int) -> list[list[Any]]:
+    return [items[i : i + size] for i in range(0, len(items), size)]
 
 
 def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
@@ -171,9 +168,10 @@ def build_dataset(
         done = {r["file"]: r for r in (from_cache(rec, ctx) for rec in records) if r is not None}
         todo = [r["file"] for r in records if r["file"] not in done]
         runner = ctx.cfg.runner
-        batches = _batches(todo, runner.batch_sizes(len(todo)))
-        log.info("%d raw episodes, %d from cache; %d to %s in %d task runs", len(records), len(done), len(todo),
-                 runner.kind, len(batches))  # fmt: skip
+        per_task = runner.batch_size(len(todo))
+        batches = _batches(todo, per_task)
+        log.info("%d raw episodes, %d from cache; %d to %s, %d per task", len(records), len(done), len(todo),
+                 runner.kind, per_task)  # fmt: skip
         if batches:
             fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
             ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)

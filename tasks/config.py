@@ -195,28 +195,15 @@ class RunnerConfig(_Strict):
     max_workers: int = Field(2, ge=1, description="task runs at once (threads or processes); also export workers")
     episodes_per_task: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
         "auto",
-        description="episodes one task run carries through every per-episode stage; auto: guided, each task run "
-        "takes 1/(2 max_workers) of the episodes not yet handed out (large task runs first, single episodes last, "
-        "so the workers finish together; each task run costs Prefect 5-100 ms, Dask ~0.1 s)",
+        description="episodes one task run carries through every per-episode stage; auto: about four task "
+        "runs per worker (each task run costs Prefect 5-100 ms, Dask ~0.1 s; four per worker balance the load)",
     )
 
-    def batch_sizes(self, episodes: int) -> list[int]:
-        """Episodes per task run, in the order they are handed out, for a build of ``episodes``.
-
-        ``auto`` is guided self-scheduling: a task run takes ``ceil(left / (2 * max_workers))`` of the
-        ``left`` episodes not yet handed out, so the last ones carry one episode each and no worker
-        waits long for another to finish a large batch (100 episodes, 2 workers: 25, 19, 14, 11, 8, 6,
-        5, 3, 3, 2, 1, 1, 1, 1).
-        """
-        if self.episodes_per_task != "auto":
-            n = self.episodes_per_task
-            return [n] * (episodes // n) + ([episodes % n] if episodes % n else [])
-        sizes: list[int] = []
-        left = episodes
-        while left > 0:
-            sizes.append(max(1, math.ceil(left / (2 * self.max_workers))))
-            left -= sizes[-1]
-        return sizes
+    def batch_size(self, episodes: int) -> int:
+        """Episodes per task run for a build of ``episodes``."""
+        if self.episodes_per_task == "auto":
+            return max(1, math.ceil(episodes / (4 * self.max_workers)))
+        return self.episodes_per_task
     min_free_mb: int = Field(
         1024,
         ge=0,

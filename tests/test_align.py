@@ -500,4 +500,5 @@ def test_frame_level_is_the_exports_only_for_a_stack_at_its_export_size():
     assert frame_level("rgb_primary", (58, 480, 640, 3), sizes) == 1
     assert frame_level("depth_primary", (58, 96, 96), sizes) == 1
     assert frame_level("rgb_wrist", (58, 100, 120, 3), sizes) == 4
-    assert frame_level("rgb_side", (58, 256, 256, 3), sizes) == 1 and frame_level("rgb_primary", (1, 256, 256, 3), {}) == 1
+    assert frame_level("rgb_side", (58, 256, 256, 3), sizes) == 1  # not a camera of the spec
+    assert frame_level("rgb_primary", (1, 256, 256, 3), {}) == 1  # no export sizes given

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from tasks.config import ConfigError, RunnerConfig, load_pipeline_config
+from tasks.config import ConfigError, load_pipeline_config
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
 
@@ -56,21 +56,3 @@ def test_slice_is_what_the_stage_reads():
     cfg = load_pipeline_config(DEFAULT_PIPELINE)
     s = cfg.slice("alignment", "export.gzip_level")
     assert s == {"alignment": {"control_hz": 10, "max_staleness_periods": 4.0}, "export.gzip_level": 4}
-
-
-def test_auto_batches_are_guided_large_first_single_episodes_last():
-    """auto: each task run takes ceil(left / (2 workers)) of the episodes left; a fixed size cuts evenly."""
-    two = RunnerConfig(kind="processes", max_workers=2)
-    assert two.batch_sizes(100) == [25, 19, 14, 11, 8, 6, 5, 3, 3, 2, 1, 1, 1, 1]
-    assert two.batch_sizes(6) == [2, 1, 1, 1, 1] and two.batch_sizes(1) == [1] and two.batch_sizes(0) == []
-    four = RunnerConfig(kind="dask", max_workers=4)
-    assert sum(four.batch_sizes(1000)) == 1000 and four.batch_sizes(1000)[:3] == [125, 110, 96]
-    fixed = RunnerConfig(kind="dask", max_workers=2, episodes_per_task=8)
-    assert fixed.batch_sizes(20) == [8, 8, 4] and fixed.batch_sizes(16) == [8, 8]
-
-
-def test_batches_cut_the_episodes_in_order():
-    from flows.build import _batches
-
-    assert _batches(list("abcdefg"), [3, 2, 1, 1]) == [["a", "b", "c"], ["d", "e"], ["f"], ["g"]]
-    assert _batches([], []) == []
