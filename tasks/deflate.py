@@ -25,10 +25,6 @@ import h5py
 import numpy as np
 from h5py._objects import phil
 
-# h5py 3.14 (the newest tensorflow 2.21 allows) runs read_direct_chunk/write_direct_chunk without
-# its global lock, unlike every other call: two threads writing chunks crash the process
-# (h5py/h5py#2764, merged after 3.14). Take the lock h5py's own calls take.
-
 
 class Deflated:
     """zlib streams at one level, by the bytes they compress."""
@@ -78,6 +74,11 @@ def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflate
         data = frames[t].tobytes()
         stream = zlib.compress(data, level) if keep is None else keep.add(data)
         put_chunk(ds, t, stream)
+
+
+# put_chunk/get_chunk take h5py's global lock themselves: h5py 3.14 (the newest tensorflow 2.21 allows)
+# runs read_direct_chunk/write_direct_chunk without it, unlike every other call, and two threads
+# writing chunks crash the process (h5py/h5py#2764, merged after 3.14).
 
 
 def put_chunk(ds: h5py.Dataset, t: int, stream: bytes) -> None:

@@ -177,19 +177,19 @@ def _copyable(src: h5py.Dataset, shape: tuple[int, ...], dtype: np.dtype, level:
 def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) -> np.ndarray:
     """Copy ``src``'s gzip chunks into ``dst`` as they are; returns the frames, inflated from those chunks.
 
-    ``keep`` gets each chunk as the stream of its frame (the RLDS record's depth tensors). A chunk
-    stored without its filter (HDF5 may skip an optional one) is deflated here.
+    ``keep`` gets each chunk as the stream of its frame (the RLDS record's depth tensors). The
+    processed stacks are written by :func:`tasks.deflate.write_frames`, so every chunk is deflated.
     """
     frames = np.empty(src.shape, src.dtype)
-    level = int(src.compression_opts)
     for t in range(src.shape[0]):
         mask, chunk = get_chunk(src, t)
-        data = chunk if mask else zlib.decompress(chunk)
+        if mask:
+            raise ValueError(f"{src.file.filename}: {src.name} chunk {t} is stored unfiltered; rebuild the episode")
+        data = zlib.decompress(chunk)
         frames[t] = np.frombuffer(data, src.dtype).reshape(src.shape[1:])
-        stream = zlib.compress(data, level) if mask else chunk
         if keep is not None:
-            keep.keep(data, stream)
-        put_chunk(dst, t, stream)
+            keep.keep(data, chunk)
+        put_chunk(dst, t, chunk)
     return frames
 
 
