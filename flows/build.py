@@ -1,87 +1,29 @@
-"""The build flow: fan out per-episode stages over raw episodes, reduce to the dataset stages."""
+"""The build flow: fan out per-episode stages over raw episodes (:mod:`flows.fanout`), reduce to the dataset stages."""
 
 from __future__ import annotations
 
-import os
-import socket
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, get_run_logger, task, unmapped
-from prefect.cache_policies import NO_CACHE
-from prefect.futures import PrefectFuture, as_completed
-from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
+from prefect import flow, get_run_logger, task
+from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.utilities.annotations import quote
 
 from flows import dataset_stages, episode_stages
-from flows.cache import CacheMiss, lookup_only
 from flows.context import BuildContext, load_context
+from flows.fanout import NO_CACHE_OPTS, batches_of, discover, episodes_flow, from_cache, task_runner
 from flows.presentation import card_summary
-from flows.progress import EpisodeProgress, publish_outcomes
+from flows.progress import publish_outcomes
 from flows.publish import clean_leftovers
 from tasks.build_lock import BuildLock
-from tasks.config import RunnerConfig, load_pipeline_config
-from tasks.disk_space import DiskFullError, disk_full
-from tasks.vocab import Check
+from tasks.config import load_pipeline_config
+from tasks.disk_space import disk_full
 
 Record = dict[str, Any]
 
 
-def discover(raw_root: Path) -> list[Path]:
-    """Every ``<raw_root>/<session_id>/<episode>.h5``, sorted (annotations/ is not a session)."""
-    return sorted(p for p in raw_root.glob("*/*.h5") if p.parent.name != "annotations" and p.is_file())
-
-
-def _guarded(stage: str, rec: Record, ctx: BuildContext, memo: episode_stages.Memo) -> Record:
-    """Run one stage; an unexpected error rejects this episode only, with the error named."""
-    fn = getattr(episode_stages, stage)  # looked up at call time (tests substitute a stage)
-    try:
-        return fn(rec, ctx, memo)
-    except CacheMiss:
-        raise
-    except Exception as exc:  # noqa: BLE001 - one bad episode never stops the build
-        full = disk_full(exc, ctx.out_root)
-        if full is not None:  # not this episode's fault: stop the build rather than publish without it
-            raise full from exc
-        get_run_logger().error("stage %s failed on %s:\n%s", stage, rec["file"], traceback.format_exc())
-        return episode_stages.reject(
-            rec, Check.INTERNAL, f"unexpected error in stage {stage}: {type(exc).__name__}: {exc}"
-        )
-
-
-def run_episode(rec: Record, ctx: BuildContext) -> Record:
-    """Every per-episode stage in order, each cached on its own key; the decoded data passes in memory."""
-    memo: episode_stages.Memo = {}
-    for stage in episode_stages.STAGES:
-        rec = _guarded(stage, rec, ctx, memo)
-    return {**rec, "worker": {"host": socket.gethostname(), "pid": os.getpid()}}  # where it ran (scale-out)
-
-
-def from_cache(rec: Record, ctx: BuildContext) -> Record | None:
-    """The episode's final record if every stage it reaches is cached (looked up here, nothing computed), else None.
-
-    A nightly rebuild sends only the episodes with work to do to the task runner: the others cost a
-    few cache lookups in the flow's own process instead of a task run and a worker each.
-    """
-    with lookup_only():
-        try:
-            return run_episode(rec, ctx)
-        except CacheMiss:
-            return None
-
-
-_TASK_OPTS = {"cache_policy": NO_CACHE, "persist_result": False}
-
-
-@task(name="episodes", **_TASK_OPTS)
-def episodes_task(recs: list[Record], ctx: BuildContext) -> list[Record]:
-    """Ingest, validate, align, kinematics, consistency, language and process a batch of episodes."""
-    return [run_episode(r, ctx) for r in recs]
-
-
-@task(name="assemble_dataset", **_TASK_OPTS)
+@task(name="assemble_dataset", **NO_CACHE_OPTS)
 def assemble_task(
     records: list[Record], ctx: BuildContext, dataset: str, version: str, explicit: bool, started: float
 ) -> Record:
@@ -89,52 +31,6 @@ def assemble_task(
     return dataset_stages.assemble_dataset(
         records, ctx, dataset=dataset, version=version, started=started, explicit_version=explicit
     )
-
-
-def _batches(items: list[Any], size: int) -> list[list[Any]]:
-    return [items[i : i + size] for i in range(0, len(items), size)]
-
-
-def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:
-    """The records a batch ended with; a crashed task run (a worker killed) rejects only its episodes."""
-    future.wait()
-    state = future.state
-    if state.is_completed():
-        return future.result()
-    exc = future.result(raise_on_failure=False) if state.is_failed() else None
-    if isinstance(exc, BaseException) and isinstance(exc, DiskFullError):
-        raise exc
-    why = f"task run ended {state.name}: {state.message}"
-    return [episode_stages.reject(r, Check.INTERNAL, why) for r in batch]
-
-
-@flow(name="databuild-episodes", log_prints=False)
-def episodes_flow(
-    raw_root: str,
-    calib_root: str,
-    out_root: str,
-    config_path: str,
-    files: list[list[str]],
-    progress_bars: bool = False,
-) -> quote[list[Record]]:
-    """The per-episode fan-out, on the task runner ``conf/pipeline.yaml`` names (set by :func:`build_dataset`).
-
-    A subflow, so that its runner's workers (processes, or a Dask cluster's) serve only this phase
-    and are gone before the dataset stages start theirs. ``files``: the raw files (relative to the
-    raw root) of each task run's batch; its parameters stay small, as Prefect sends them to its API.
-    """
-    ctx = load_context(Path(raw_root), Path(calib_root), Path(out_root), Path(config_path))
-    batches = [[episode_stages.new_record(ctx.raw_root, ctx.raw_root / f) for f in b] for b in files]
-    futures = episodes_task.map(batches, ctx=unmapped(ctx)) if batches else []
-    batch_of = {f.task_run_id: (i, b) for i, (f, b) in enumerate(zip(futures, batches, strict=True))}
-    settled: dict[int, list[Record]] = {}
-    with EpisodeProgress(episode_stages.STAGES, sum(len(b) for b in batches), terminal=progress_bars) as progress:
-        for f in as_completed(list(futures)):
-            i, batch = batch_of[f.task_run_id]
-            settled[i] = _settle(f, batch)
-            progress.finished(settled[i])
-    # quoted: Prefect would walk every record (thousands of small dicts) looking for futures
-    return quote([r for i in range(len(batches)) for r in settled[i]])
 
 
 @flow(name="databuild-build", task_runner=ThreadPoolTaskRunner(max_workers=2), log_prints=False)
@@ -169,7 +65,7 @@ def build_dataset(
         todo = [r["file"] for r in records if r["file"] not in done]
         runner = ctx.cfg.runner
         per_task = runner.batch_size(len(todo))
-        batches = _batches(todo, per_task)
+        batches = batches_of(todo, per_task)
         log.info("%d raw episodes, %d from cache; %d to %s, %d per task", len(records), len(done), len(todo),
                  runner.kind, per_task)  # fmt: skip
         if batches:
@@ -193,33 +89,6 @@ def build_dataset(
     publish_outcomes(report, card_summary(published))
     log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))
     return report
-
-
-def task_runner(runner: RunnerConfig) -> TaskRunner:
-    """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names, for the per-episode fan-out.
-
-    ``dask``: the scheduler at ``runner.address``, or a ``LocalCluster`` of ``max_workers`` single-threaded
-    worker processes (no dashboard: nothing listens beyond what the build needs) for the subflow's lifetime.
-    Hand Dask batches (``episodes_per_task``): each task costs it ~0.1 s.
-    """
-    if runner.kind == "processes":
-        return ProcessPoolTaskRunner(max_workers=runner.max_workers)
-    if runner.kind == "dask":
-        from prefect_dask import DaskTaskRunner
-
-        if runner.address:
-            return DaskTaskRunner(address=runner.address)
-        return DaskTaskRunner(
-            cluster_class="distributed.LocalCluster",
-            cluster_kwargs={
-                "n_workers": runner.max_workers,
-                "threads_per_worker": 1,
-                "processes": True,
-                "dashboard_address": None,
-                "host": "127.0.0.1",
-            },
-        )
-    return ThreadPoolTaskRunner(max_workers=runner.max_workers)
 
 
 def run_build(

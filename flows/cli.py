@@ -244,7 +244,7 @@ def _templates(args: argparse.Namespace) -> int:
 
 
 def _template_shares(raw: Path, catalogue: Any) -> int:
-    from flows.build import discover
+    from flows.fanout import discover
     from tasks.instructions import match_template, template_shares
     from tasks.raw_format import RawEpisodeError, read_episode_header
 

@@ -22,9 +22,9 @@ import pytest
 from PIL import Image
 
 from flows import dataset_stages, export_stage
-from flows.build import discover, run_episode
 from flows.context import load_context
 from flows.episode_stages import new_record
+from flows.fanout import discover, run_episode
 from tasks import language as language_mod
 from tasks import plots
 from tasks.atomic import write_bytes_atomic, write_json_atomic

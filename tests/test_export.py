@@ -323,8 +323,8 @@ def test_failing_target_fails_the_build_and_publishes_nothing(world: dict, tmp_p
 def _processed_reference_episode(reference_rig: Path, out: Path) -> Path:
     """The reference rig's episode with all three cameras, through every per-episode stage (no Prefect)."""
     from flows import episode_stages
-    from flows.build import run_episode
     from flows.context import load_context
+    from flows.fanout import run_episode
 
     ctx = load_context(reference_rig / "raw", reference_rig / "calib", out, TEST_PIPELINE)
     raw = next(p for p in sorted((reference_rig / "raw").glob("sess-*/*.h5")) if p.stem == "ref7-e0016")

@@ -236,6 +236,23 @@ def test_prefect_is_local_offline_and_quiet(prefect_harness):
     assert api is None or api.startswith("http://127.0.0.1")
 
 
+def test_fan_out_workers_import_no_dataset_stage():
+    """A task runner's worker imports the module of the task it runs: the fan-out's pulls in no export,
+    card or plotting code (what only the build's own process runs), so each worker starts ~1 s sooner."""
+    import subprocess
+    import sys
+
+    heavy = ("flows.build", "flows.dataset_stages", "flows.export_stage", "matplotlib", "tensorflow", "torch")
+    code = f"import sys, flows.fanout; print([m for m in {heavy!r} if m in sys.modules])"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip() == "[]"
+    from flows import build, fanout
+
+    assert build.episodes_flow is fanout.episodes_flow  # the build runs this very subflow
+    assert fanout.episodes_task.fn.__module__ == "flows.fanout"
+
+
 def test_unexpected_error_rejects_only_its_episode(sim: Path, first: dict, tmp_path: Path, monkeypatch):
     from flows import episode_stages
 

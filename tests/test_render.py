@@ -13,10 +13,10 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from flows.build import discover, run_episode
 from flows.cli import main
 from flows.context import load_context
 from flows.episode_stages import new_record
+from flows.fanout import discover, run_episode
 from tasks.check_projection import detect_gripper_markers
 from tasks.episode_view import RenderError, read_episode
 from tasks.export_hdf5 import dataset_shapes, write_export_episode
