@@ -164,8 +164,8 @@ class ExportConfig(_Strict):
     )
     verify_max_episodes: int = Field(100, ge=1, description="episodes each dataloader check reads per export")
     verify_side_by_side: bool = Field(
-        False, description="run the tf.data and torch checks at once (peak memory both loaders'; on 2 cores slower, "
-        "as their threads contend; for machines with cores to spare)"
+        True, description="run the tf.data and torch checks at once, each on its share of the cores (false: one after "
+        "the other, ~0.4 GB less at the peak, ~25% slower on 2 cores)"
     )
     verify_frame_stride: int = Field(
         4, ge=1, description="verify decodes the frames of every k-th step and the last (1: every step)"

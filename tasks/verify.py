@@ -12,6 +12,7 @@ This module holds what both loaders share (the schema plan, the per-batch checks
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -384,35 +385,73 @@ def _verify_loader(
     return verify_hdf5(Path(where), targets, **kw)
 
 
+def limit_threads(loader: str, threads: int) -> None:
+    """Process initializer of a loader run side by side: its library computes on ``threads`` threads.
+
+    TensorFlow's and torch's pools each size themselves to every core; two of them reading at once
+    on 2 cores then spend more time contending than computing (both at once took 33 s, one after
+    the other 31 s, side by side on one thread each 25 s, for 100 episodes at 256 px). Called
+    before the loader imports its library's runtime (nothing has run an op yet).
+    """
+    if loader == "rlds":
+        import tensorflow as tf
+
+        tf.config.threading.set_intra_op_parallelism_threads(threads)
+        tf.config.threading.set_inter_op_parallelism_threads(threads)
+    elif _torch_available():
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _side_by_side(
+    jobs: list[tuple[str, str]],
+    args: tuple[Any, ...],
+    fn: Callable[..., dict[str, Any]] = _verify_loader,
+    initializer: Callable[[str, int], None] = limit_threads,
+) -> list[dict[str, Any]]:
+    """Each loader in a process of its own, all reading at once, the cores shared out between them.
+
+    ``fn`` and ``initializer``: the loader call and the thread limit (tests substitute them).
+    """
+    from tasks.parallel import Spawned
+
+    threads = max(1, len(os.sched_getaffinity(0)) // len(jobs))
+    running = [Spawned(fn, job, *args, initializer=initializer, initargs=(job[0], threads)) for job in jobs]
+    try:
+        return [r.result() for r in running]
+    finally:
+        for r in running:
+            r.stop()
+
+
 def _staggered(
     jobs: list[tuple[str, str]], args: tuple[Any, ...], fn: Callable[..., dict[str, Any]] = _verify_loader
 ) -> list[dict[str, Any]]:
     """Each loader in a process of its own; the RLDS one is set up while the HDF5 one reads, and reads after it.
 
-    Tensorflow's ~5 s start-up (import, dataset opened, pipeline traced) on one core fills the core
-    the torch loader leaves idle; the two never read at once (their threads contend on 2 cores, and
-    both reading peaks together would be ~1.4 GB). ``fn``: the loader call (tests substitute one).
+    The memory-lean way (``export.verify_side_by_side: false``): tensorflow's ~5 s start-up (import,
+    dataset opened, pipeline traced) fills the core the torch loader leaves idle, and the two never
+    read at once (both reading peak together ~0.4 GB higher). ``fn``: the loader call (tests
+    substitute one).
     """
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
 
-    spawn = multiprocessing.get_context("spawn")
-    gate = spawn.Event()
-    first = ProcessPoolExecutor(1, mp_context=spawn)
-    second = ProcessPoolExecutor(1, mp_context=spawn, initializer=_install_gate, initargs=(gate,))
+    from tasks.parallel import Spawned
+
+    gate = multiprocessing.get_context("spawn").Event()
+    hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
+    hdf5 = Spawned(fn, hdf5_job, *args)
+    rlds = Spawned(fn, rlds_job, *args, initializer=_install_gate, initargs=(gate,))
     try:
-        hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
-        hdf5 = first.submit(fn, hdf5_job, *args)
-        rlds = second.submit(fn, rlds_job, *args)
         try:
-            hdf5_result = hdf5.result()
+            hdf5_result = hdf5.result()  # its process (torch's memory) is gone once this returns
         finally:
-            first.shutdown(wait=True)  # its process (torch's memory) is gone before tensorflow's grows
+            hdf5.stop()
             gate.set()  # also when the HDF5 loader failed: the RLDS one must not wait forever
         out = {"hdf5": hdf5_result, "rlds": rlds.result()}
     finally:
-        first.shutdown(wait=True)
-        second.shutdown(wait=True)
+        rlds.stop()
     return [out[loader] for loader, _ in jobs]
 
 
@@ -434,10 +473,12 @@ def verify_export(
         rlds_dir: the RLDS dataset (``<export>/rlds/<name>/<version>``); None verifies HDF5 only
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
-        workers: 2 runs the two loaders side by side, each in a process of its own; 1 runs them one
-            after the other, each in a process of its own, the RLDS one started (tensorflow imported, the
-            dataset opened) while the HDF5 one reads (:func:`_staggered`; peak memory: ~1 GB for
-            tensorflow's, ~0.4 GB for torch's); 0 runs both in this process.
+        workers: 2 runs the two loaders side by side, each in a process of its own computing on its
+            share of the cores (:func:`_side_by_side`; peak memory together ~1.3 GB: ~0.9 GB for
+            tensorflow's, ~0.4 GB for torch's); 1 runs them one after the other, each in a process
+            of its own, the RLDS one started (tensorflow imported, the dataset opened) while the
+            HDF5 one reads (:func:`_staggered`; ~0.4 GB less at the peak, ~25% slower on 2 cores);
+            0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
             every step's vectors, mask and language are checked either way.
         known: loader (``rlds``, ``hdf5``) -> episode id -> target name -> :meth:`Tally.state` of
@@ -447,7 +488,7 @@ def verify_export(
         The JSON-able combined result, with ``episodes``: loader -> episode id -> target name -> the
         state of each episode read now.
     """
-    from tasks.parallel import bounded_map, in_subprocess
+    from tasks.parallel import in_subprocess
 
     jobs = [("hdf5", str(export_dir))]
     not_verified: list[str] = []
@@ -456,12 +497,14 @@ def verify_export(
     else:
         not_verified = [f"{t.name}: rlds (no rlds_dir given)" for t in targets if "rlds" in t.loaders]
     args = (list(targets), max_episodes, frame_stride, dict(known or {}))
-    if workers == 1 and len(jobs) == 2:
+    if workers >= 2 and len(jobs) == 2:
+        per_loader = _side_by_side(jobs, args)
+    elif workers == 1 and len(jobs) == 2:
         per_loader = _staggered(jobs, args)
-    elif workers == 1:
+    elif workers >= 1:
         per_loader = [in_subprocess(_verify_loader, job, *args) for job in jobs]
-    else:  # 0: both here (bounded_map runs in this process below 2 workers)
-        per_loader = list(bounded_map(_verify_loader, jobs, workers=workers, args=args))
+    else:  # 0: both here
+        per_loader = [_verify_loader(job, *args) for job in jobs]
     results = [r for out in per_loader for r in out["targets"]]
     return {
         "passed": all(r["passed"] for r in results),

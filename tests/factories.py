@@ -79,8 +79,8 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
     """A stand-in loader for ``tasks.verify._staggered`` (module level: spawned workers import it).
 
     Appends ``<loader> <event> <time>`` lines to ``log``: the HDF5 one gives its pid and reads for
-    1 s (or fails); the RLDS one says when it is set up, when the gate let it read, and whether the
-    HDF5 one's process was still there then.
+    1 s (or fails, once the RLDS one is up); the RLDS one gives its pid, says when it is set up,
+    when the gate let it read, and whether the HDF5 one's process was still there then.
     """
     import os
     import time
@@ -99,9 +99,14 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
         note(f"pid-{os.getpid()}")
         time.sleep(1.0)
         if fail:
+            for _ in range(300):  # fail only once the RLDS one is up (it is then ended, not left reading)
+                if " rpid-" in Path(log).read_text():
+                    break
+                time.sleep(0.1)
             raise RuntimeError("hdf5 loader broke")
         note("done")
     else:
+        note(f"rpid-{os.getpid()}")
         verify._await_gate()
         note("reading")
         lines = (ln.split() for ln in Path(log).read_text().splitlines())
@@ -112,3 +117,60 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
         except ProcessLookupError:
             note("hdf5-process-gone")
     return {"loader": loader, "targets": []}
+
+
+def spawned_value(x: int) -> int:
+    """For ``tasks.parallel.Spawned``: returns ``2 * x``, after registering an exit handler that would hang
+    the interpreter's teardown for a minute (a process that leaves by ``os._exit`` never runs it)."""
+    import atexit
+    import time
+
+    atexit.register(time.sleep, 60)
+    return 2 * x
+
+
+def spawned_raise(message: str) -> None:
+    """For ``tasks.parallel.Spawned``: raises ``ValueError(message)``."""
+    raise ValueError(message)
+
+
+def spawned_die(code: int) -> None:
+    """For ``tasks.parallel.Spawned``: the process ends at once with ``code``, sending nothing."""
+    import os
+
+    os._exit(code)
+
+
+_THREADS: dict[str, int] = {}
+
+
+def note_threads(loader: str, threads: int) -> None:
+    """A stand-in for ``tasks.verify.limit_threads``: remembers what it was given, in its process."""
+    _THREADS[loader] = threads
+
+
+def side_by_side_probe(job: tuple[str, str], log: str) -> dict[str, Any]:
+    """A stand-in loader for ``tasks.verify._side_by_side``: logs ``<loader> started|done <time>``, reads for
+    1 s, and returns the threads its initializer was given."""
+    import time
+    from pathlib import Path
+
+    with Path(log).open("a") as f:
+        f.write(f"{job[0]} started {time.time()}\n")
+    time.sleep(1.0)
+    with Path(log).open("a") as f:
+        f.write(f"{job[0]} done {time.time()}\n")
+    return {"loader": job[0], "threads": _THREADS.get(job[0]), "targets": []}
+
+
+def loader_threads(loader: str) -> int:
+    """In a process whose initializer was ``tasks.verify.limit_threads``: the threads its library computes on."""
+    if loader == "rlds":
+        import tensorflow as tf
+
+        return tf.config.threading.get_intra_op_parallelism_threads() * 100 + (
+            tf.config.threading.get_inter_op_parallelism_threads()
+        )
+    import torch
+
+    return torch.get_num_threads()

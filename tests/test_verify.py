@@ -542,20 +542,22 @@ def test_numpy_policy_pools_the_mean_of_each_grid_cell():
         np.testing.assert_allclose(policy._pool(images), np.concatenate(expected, axis=1), rtol=0, atol=1e-6)
 
 
-def test_staggered_loaders_give_the_result_of_one_process(export, rlds_dir, targets, results):
-    """What a build runs (``runner.isolate``, not side by side): each loader in its own process, the RLDS
-    one set up while the HDF5 one reads; the same result as both in this process and side by side."""
+@pytest.mark.parametrize("workers", [2, 1])
+def test_loaders_in_their_own_processes_give_the_result_of_one_process(export, rlds_dir, targets, results, workers):
+    """What a build runs (``runner.isolate``): each loader in its own process, side by side on a thread
+    each (2) or staggered (1, the RLDS one set up while the HDF5 one reads); the same result as both here."""
     here = verify_export(export, targets, rlds_dir=rlds_dir, workers=0)
-    staggered = verify_export(export, targets, rlds_dir=rlds_dir, workers=1)
-    assert staggered == here
-    assert staggered["targets"] == results["targets"]
-    assert [r["loader"] for r in staggered["targets"]] == ["rlds"] * 4 + ["hdf5"] * 4
+    apart = verify_export(export, targets, rlds_dir=rlds_dir, workers=workers)
+    assert apart == here
+    assert apart["targets"] == results["targets"]
+    assert [r["loader"] for r in apart["targets"]] == ["rlds"] * 4 + ["hdf5"] * 4
 
 
 @pytest.mark.parametrize("fail", [False, True])
 def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_path, fail):
     """The RLDS loader's process starts with the HDF5 one's but passes the gate only once that one is done and
-    its process gone; when the HDF5 loader fails, its error is raised and the RLDS one is let go (nothing hangs)."""
+    its process gone; when the HDF5 loader fails, its error is raised and the RLDS one's process ended (nothing
+    hangs, nothing is left running)."""
     import threading
 
     from factories import staggered_probe
@@ -579,11 +581,13 @@ def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_p
     assert when["rlds started"] < when.get("hdf5 done", when["hdf5 started"] + 1.0)  # set up while the HDF5 one reads
     if fail:
         assert str(out["error"]) == "hdf5 loader broke" and "hdf5 done" not in when
-        assert "rlds reading" in when  # let go all the same
+        rlds_pid = next(int(k.split("-")[1]) for k in when if k.startswith("rlds rpid-"))
+        with pytest.raises(ProcessLookupError):
+            os.kill(rlds_pid, 0)  # ended with the failure, not left reading
     else:
         assert [r["loader"] for r in out["result"]] == ["rlds", "hdf5"]  # in the jobs' order
         assert when["rlds reading"] >= when["hdf5 done"]
-    assert "rlds hdf5-process-gone" in when  # its memory is freed before the RLDS loader's grows
+        assert "rlds hdf5-process-gone" in when  # its memory is freed before the RLDS loader's grows
 
 
 def test_rlds_ready_is_called_once_set_up_and_before_reading(rlds_dir, targets, results, monkeypatch):

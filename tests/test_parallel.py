@@ -1,0 +1,74 @@
+"""Worker processes: one-off calls in a spawned process of their own, and the verify loaders run in them."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+from factories import loader_threads, note_threads, side_by_side_probe, spawned_die, spawned_raise, spawned_value
+
+from tasks.parallel import RemoteTraceback, Spawned, in_subprocess
+from tasks.verify import _side_by_side, limit_threads
+
+
+def _within(seconds: float, fn: Any) -> dict[str, Any]:
+    """``fn()``'s result or exception, or a failure if it has not returned within ``seconds``."""
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["result"] = fn()
+        except Exception as exc:  # noqa: BLE001 - checked by the caller
+            out["error"] = exc
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    assert not worker.is_alive(), f"did not return within {seconds} s"
+    return out
+
+
+def test_spawned_returns_and_its_process_leaves_without_the_interpreters_teardown():
+    """The process sends its result and ends by ``os._exit``: an exit handler that would hang its teardown
+    for a minute never runs, so the call returns (and the process is gone) at once."""
+    job = Spawned(spawned_value, 21)
+    t0 = time.monotonic()
+    out = _within(30, job.result)
+    assert out == {"result": 42}
+    assert time.monotonic() - t0 < 30 and not job.process.is_alive() and job.process.exitcode == 0
+
+
+def test_in_subprocess_raises_the_calls_exception_with_its_traceback():
+    with pytest.raises(ValueError, match="^bad key 'x' in f.yaml$") as err:
+        in_subprocess(spawned_raise, "bad key 'x' in f.yaml")
+    assert isinstance(err.value.__cause__, RemoteTraceback)
+    assert "in spawned_raise" in str(err.value.__cause__) and "ValueError: bad key" in str(err.value.__cause__)
+
+
+def test_a_process_that_dies_without_a_result_is_named_with_its_exit_code():
+    with pytest.raises(RuntimeError, match=r"^spawned_die died in its process \(exit code 3\) before returning"):
+        Spawned(spawned_die, 3).result()
+
+
+def test_loaders_side_by_side_start_together_each_on_its_share_of_the_cores(tmp_path):
+    """Both loaders' processes read at once (each starts before the other is done), each told to compute on
+    half the cores this process may use; the results come back in the jobs' order."""
+    import os
+
+    log = tmp_path / "log"
+    out = _within(120, lambda: _side_by_side([("rlds", "r"), ("hdf5", "h")], (str(log),), side_by_side_probe,
+                                             note_threads))  # fmt: skip
+    share = max(1, len(os.sched_getaffinity(0)) // 2)
+    assert out["result"] == [{"loader": "rlds", "threads": share, "targets": []},
+                             {"loader": "hdf5", "threads": share, "targets": []}]  # fmt: skip
+    when = {" ".join(line.split()[:2]): float(line.split()[2]) for line in log.read_text().splitlines()}
+    assert when["rlds started"] < when["hdf5 done"] and when["hdf5 started"] < when["rlds done"]
+
+
+@pytest.mark.parametrize(("loader", "expected"), [("rlds", 101), ("hdf5", 1)])
+def test_limit_threads_sets_the_loaders_library_pools(loader, expected):
+    """tensorflow's intra-op and inter-op pools (100 * intra + inter) and torch's intra-op threads: 1 each
+    (unset, tensorflow reports 0, "one per core", and torch the cores)."""
+    assert Spawned(loader_threads, loader, initializer=limit_threads, initargs=(loader, 1)).result() == expected
