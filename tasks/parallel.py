@@ -106,11 +106,34 @@ class Spawned:
             raise exc from RemoteTraceback(where)
         return value
 
+    @property
+    def connection(self) -> Any:
+        """The end :meth:`result` reads from: ready (``multiprocessing.connection.wait``) once the result is sent."""
+        return self._recv
+
     def stop(self) -> None:
         """End the process if it still runs (after an error elsewhere: nothing is left behind)."""
         if self.process.is_alive():
             self.process.terminate()
         self.process.join()
+
+
+def results_as_sent(running: list[Spawned]) -> list[Any]:
+    """Every call's result, in ``running``'s order, each taken as soon as its process sends it.
+
+    So each process leaves as soon as it is done (one that sent a large result would otherwise
+    wait, memory and all, until the ones before it in the list are done). The first exception is
+    raised at once; the caller stops the others.
+    """
+    from multiprocessing.connection import wait
+
+    out: list[Any] = [None] * len(running)
+    pending = {r.connection: i for i, r in enumerate(running)}
+    while pending:
+        for conn in wait(list(pending)):
+            i = pending.pop(conn)
+            out[i] = running[i].result()
+    return out
 
 
 def _run_and_exit(

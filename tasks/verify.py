@@ -389,10 +389,15 @@ def limit_threads(loader: str, threads: int) -> None:
     """Process initializer of a loader run side by side: its library computes on ``threads`` threads.
 
     TensorFlow's and torch's pools each size themselves to every core; two of them reading at once
-    on 2 cores then spend more time contending than computing (both at once took 33 s, one after
-    the other 31 s, side by side on one thread each 25 s, for 100 episodes at 256 px). Called
-    before the loader imports its library's runtime (nothing has run an op yet).
+    on 2 cores then spend more time contending than computing (100 episodes exported at 256 px:
+    both at once 33 s, one after the other 31 s, side by side on one thread each 22-25 s). Called
+    first in the loader's process, before any op has run (tensorflow's pools are fixed then).
+
+    Also caps glibc's malloc arenas at ``threads``: tensorflow's allocations from its many threads
+    (tf.data's among them) otherwise spread over arenas that fragment and keep growing, ~150 MB
+    more at the end of 100 episodes (peak 0.85 against 1.0 GB, no slower).
     """
+    _cap_malloc_arenas(threads)
     if loader == "rlds":
         import tensorflow as tf
 
@@ -402,6 +407,20 @@ def limit_threads(loader: str, threads: int) -> None:
         import torch
 
         torch.set_num_threads(threads)
+
+
+def _cap_malloc_arenas(arenas: int) -> None:
+    """``mallopt(M_ARENA_MAX, arenas)`` where the C library is glibc (elsewhere nothing happens)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None and hasattr(libc, "mallopt"):
+            libc.mallopt(-8, max(1, arenas))  # M_ARENA_MAX (malloc.h)
+    except OSError:
+        pass
 
 
 def _side_by_side(
@@ -414,12 +433,12 @@ def _side_by_side(
 
     ``fn`` and ``initializer``: the loader call and the thread limit (tests substitute them).
     """
-    from tasks.parallel import Spawned
+    from tasks.parallel import Spawned, results_as_sent
 
     threads = max(1, len(os.sched_getaffinity(0)) // len(jobs))
     running = [Spawned(fn, job, *args, initializer=initializer, initargs=(job[0], threads)) for job in jobs]
     try:
-        return [r.result() for r in running]
+        return results_as_sent(running)
     finally:
         for r in running:
             r.stop()

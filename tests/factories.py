@@ -174,3 +174,70 @@ def loader_threads(loader: str) -> int:
     import torch
 
     return torch.get_num_threads()
+
+
+def spawned_big(pid_file: str) -> bytes:
+    """For ``tasks.parallel.results_as_sent``: writes its pid to ``pid_file`` and returns 4 MB (more than a
+    pipe holds: its process cannot leave until the parent reads them)."""
+    import os
+    from pathlib import Path
+
+    Path(pid_file + ".tmp").write_text(str(os.getpid()))
+    os.replace(pid_file + ".tmp", pid_file)
+    return b"x" * (4 << 20)
+
+
+def spawned_after(pid_file: str) -> str:
+    """For ``tasks.parallel.results_as_sent``: returns ``"after"`` once the process whose pid ``pid_file``
+    holds is gone, ``"timeout"`` if it is still there after 60 s."""
+    import os
+    import time
+    from pathlib import Path
+
+    for _ in range(600):
+        if Path(pid_file).exists():
+            try:
+                os.kill(int(Path(pid_file).read_text()), 0)
+            except ProcessLookupError:
+                return "after"
+        time.sleep(0.1)
+    return "timeout"
+
+
+def malloc_heaps(cap: int | None) -> int:
+    """In a fresh process: glibc's malloc arenas ("heaps" in ``malloc_info``) after four threads allocated at
+    once, with ``tasks.verify._cap_malloc_arenas(cap)`` first when ``cap`` is given (-1: not glibc)."""
+    import ctypes
+    import ctypes.util
+    import tempfile
+    import threading
+
+    from tasks.verify import _cap_malloc_arenas
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    if not hasattr(libc, "malloc_info"):
+        return -1
+    if cap is not None:
+        _cap_malloc_arenas(cap)
+
+    together = threading.Barrier(4)
+
+    def churn() -> None:
+        keep = [bytearray(10_000) for _ in range(200)]  # above pymalloc's 512 bytes: from malloc
+        together.wait()  # all four alive, each with the arena its first malloc took
+        del keep
+
+    threads = [threading.Thread(target=churn) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    libc.fopen.restype = ctypes.c_void_p
+    libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+    libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+    libc.fclose.argtypes = [ctypes.c_void_p]
+    with tempfile.NamedTemporaryFile(suffix=".xml") as f:
+        fp = libc.fopen(f.name.encode(), b"w")
+        libc.malloc_info(0, fp)
+        libc.fclose(fp)
+        return open(f.name).read().count("<heap nr=")

@@ -7,9 +7,19 @@ import time
 from typing import Any
 
 import pytest
-from factories import loader_threads, note_threads, side_by_side_probe, spawned_die, spawned_raise, spawned_value
+from factories import (
+    loader_threads,
+    malloc_heaps,
+    note_threads,
+    side_by_side_probe,
+    spawned_after,
+    spawned_big,
+    spawned_die,
+    spawned_raise,
+    spawned_value,
+)
 
-from tasks.parallel import RemoteTraceback, Spawned, in_subprocess
+from tasks.parallel import RemoteTraceback, Spawned, in_subprocess, results_as_sent
 from tasks.verify import _side_by_side, limit_threads
 
 
@@ -52,6 +62,19 @@ def test_a_process_that_dies_without_a_result_is_named_with_its_exit_code():
         Spawned(spawned_die, 3).result()
 
 
+def test_results_are_taken_as_each_process_sends_them(tmp_path):
+    """The second call's 4 MB result is read while the first still runs, so its process leaves at once: the
+    first returns only once that process is gone (taken in list order, both would wait on each other)."""
+    pid_file = str(tmp_path / "pid")
+    running = [Spawned(spawned_after, pid_file), Spawned(spawned_big, pid_file)]
+    try:
+        out = _within(90, lambda: results_as_sent(running))
+    finally:
+        for r in running:
+            r.stop()
+    assert out["result"][0] == "after" and out["result"][1] == b"x" * (4 << 20)
+
+
 def test_loaders_side_by_side_start_together_each_on_its_share_of_the_cores(tmp_path):
     """Both loaders' processes read at once (each starts before the other is done), each told to compute on
     half the cores this process may use; the results come back in the jobs' order."""
@@ -72,3 +95,12 @@ def test_limit_threads_sets_the_loaders_library_pools(loader, expected):
     """tensorflow's intra-op and inter-op pools (100 * intra + inter) and torch's intra-op threads: 1 each
     (unset, tensorflow reports 0, "one per core", and torch the cores)."""
     assert Spawned(loader_threads, loader, initializer=limit_threads, initargs=(loader, 1)).result() == expected
+
+
+def test_a_loader_process_caps_mallocs_arenas_at_its_threads():
+    """Four threads allocating at once take an arena each (and the main one: 5); capped at 1 or 2, they
+    share (tensorflow's many threads otherwise fragment ~150 MB more over 100 episodes)."""
+    heaps = [Spawned(malloc_heaps, cap).result() for cap in (None, 1, 2)]
+    if heaps[0] == -1:
+        pytest.skip("not glibc: no malloc_info, and no arenas to cap")
+    assert heaps == [5, 1, 2]
