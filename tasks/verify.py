@@ -355,12 +355,14 @@ _GATE: Any = None
 
 
 def _install_gate(gate: Any) -> None:
-    """Pool initializer: the event the RLDS loader waits on before it reads.
+    """Process initializer of a staggered RLDS loader: the event it waits on before it reads.
 
     An initializer's arguments are the only way to hand a spawned worker an event (a call's cannot be).
+    Also caps malloc's arenas at the cores (see :func:`limit_threads`: tensorflow's peak ~0.15 GB lower).
     """
     global _GATE
     _GATE = gate
+    _cap_malloc_arenas(len(os.sched_getaffinity(0)))
 
 
 def _await_gate() -> None:
@@ -449,10 +451,10 @@ def _staggered(
 ) -> list[dict[str, Any]]:
     """Each loader in a process of its own; the RLDS one is set up while the HDF5 one reads, and reads after it.
 
-    The memory-lean way (``export.verify_side_by_side: false``): tensorflow's ~5 s start-up (import,
-    dataset opened, pipeline traced) fills the core the torch loader leaves idle, and the two never
-    read at once (both reading peak together ~0.4 GB higher). ``fn``: the loader call (tests
-    substitute one).
+    The memory-lean way (``export.verify_side_by_side: false``, the default): tensorflow's ~5 s
+    start-up (import, dataset opened, pipeline traced) fills the core the torch loader leaves idle,
+    and the two never read at once (both reading peak together ~0.35 GB higher). ``fn``: the loader
+    call (tests substitute one).
     """
     import multiprocessing
 
