@@ -85,7 +85,8 @@ class Spawned:
         ctx = multiprocessing.get_context("spawn")
         self._recv, send = ctx.Pipe(duplex=False)
         self.name = getattr(fn, "__name__", repr(fn))
-        self.process = ctx.Process(target=_run_and_exit, args=(send, fn, args, initializer, initargs), daemon=True)
+        # not a daemon: the call may start processes of its own (a DataLoader's workers)
+        self.process = ctx.Process(target=_run_and_exit, args=(send, fn, args, initializer, initargs))
         self.process.start()
         send.close()  # the child holds the only write end: its death ends the parent's recv
 
@@ -149,10 +150,16 @@ def _run_and_exit(
         out, code = ("error", (exc, traceback.format_exc())), 1
     try:
         send.send(out)
+    except (BrokenPipeError, ConnectionError):  # the parent is gone: nobody to tell
+        code = 1
     except Exception as exc:  # noqa: BLE001 - an unpicklable result or exception: say what it was
         what = "result" if out[0] == "ok" else f"exception ({out[1][1].strip().splitlines()[-1]})"
         failed = RuntimeError(f"{getattr(fn, '__name__', fn)}: its {what} could not be sent: {exc!r}")
-        send.send(("error", (failed, "")))
+        try:
+            send.send(("error", (failed, "")))
+        except OSError:
+            pass
+        code = 1
     send.close()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -241,3 +241,18 @@ def malloc_heaps(cap: int | None) -> int:
         libc.malloc_info(0, fp)
         libc.fclose(fp)
         return open(f.name).read().count("<heap nr=")
+
+
+def spawned_unpicklable() -> Any:
+    """For ``tasks.parallel.Spawned``: returns what cannot be pickled (a lambda)."""
+    return lambda: None
+
+
+def spawned_with_child() -> int:
+    """For ``tasks.parallel.Spawned``: starts a process of its own (as a DataLoader's workers do); its exit code."""
+    import multiprocessing
+
+    p = multiprocessing.get_context("spawn").Process(target=int)
+    p.start()
+    p.join()
+    return p.exitcode

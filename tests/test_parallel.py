@@ -16,7 +16,9 @@ from factories import (
     spawned_big,
     spawned_die,
     spawned_raise,
+    spawned_unpicklable,
     spawned_value,
+    spawned_with_child,
 )
 
 from tasks.parallel import RemoteTraceback, Spawned, in_subprocess, results_as_sent
@@ -60,6 +62,12 @@ def test_in_subprocess_raises_the_calls_exception_with_its_traceback():
 def test_a_process_that_dies_without_a_result_is_named_with_its_exit_code():
     with pytest.raises(RuntimeError, match=r"^spawned_die died in its process \(exit code 3\) before returning"):
         Spawned(spawned_die, 3).result()
+
+
+def test_a_result_that_cannot_be_sent_is_named_and_a_call_may_start_processes():
+    with pytest.raises(RuntimeError, match=r"^spawned_unpicklable: its result could not be sent: "):
+        in_subprocess(spawned_unpicklable)
+    assert in_subprocess(spawned_with_child) == 0  # not a daemon: children allowed
 
 
 def test_results_are_taken_as_each_process_sends_them(tmp_path):
