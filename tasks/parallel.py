@@ -9,6 +9,7 @@ as soon as it sent its result. Workers are spawned (not forked): the parent may 
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing
 import os
 import sys
@@ -69,10 +70,11 @@ class RemoteTraceback(Exception):
 class Spawned:
     """``fn(*args)`` in a spawned process of its own, started at once; :meth:`result` waits for it.
 
-    The process sends its result down a pipe and leaves with ``os._exit``: what it imported and holds
-    goes with it, without the interpreter's teardown (TensorFlow's takes ~2 s, torch's ~1 s, time
-    the caller would otherwise wait in ``ProcessPoolExecutor.shutdown``). So ``fn`` must leave
-    nothing to flush: it returns its result and writes its files atomically before returning.
+    The process sends its result down a pipe, runs the exit handlers the call registered (after the
+    result is sent: the parent does not wait for them) and leaves with ``os._exit``: what it imported
+    and holds goes with it, without the rest of the interpreter's teardown (TensorFlow's takes ~2 s,
+    torch's ~1 s, time the caller would otherwise wait in ``ProcessPoolExecutor.shutdown``). So
+    ``fn`` must leave nothing to flush: it returns its result and closes its files before returning.
     """
 
     def __init__(
@@ -161,6 +163,7 @@ def _run_and_exit(
             pass
         code = 1
     send.close()
+    atexit._run_exitfuncs()  # what the call registered (tensorflow's autograph removes its temporary files)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -120,12 +120,12 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
 
 
 def spawned_value(x: int) -> int:
-    """For ``tasks.parallel.Spawned``: returns ``2 * x``, after registering an exit handler that would hang
-    the interpreter's teardown for a minute (a process that leaves by ``os._exit`` never runs it)."""
-    import atexit
+    """For ``tasks.parallel.Spawned``: returns ``2 * x``, leaving a thread running that the interpreter's
+    teardown would wait a minute for (a process that leaves by ``os._exit`` does not)."""
+    import threading
     import time
 
-    atexit.register(time.sleep, 60)
+    threading.Thread(target=time.sleep, args=(60,), daemon=False).start()
     return 2 * x
 
 
@@ -256,3 +256,24 @@ def spawned_with_child() -> int:
     p.start()
     p.join()
     return p.exitcode
+
+
+def spawned_autograph(tmp: str) -> float:
+    """For ``tasks.parallel.Spawned``: traces a tf.function (autograph writes a temporary module into ``tmp``,
+    removed by an exit handler); returns when it finished."""
+    import os
+    import tempfile
+    import time
+
+    os.environ["TMPDIR"] = tmp
+    tempfile.tempdir = tmp
+    import tensorflow as tf
+
+    @tf.function
+    def f(x: Any) -> Any:
+        if x > 0:  # a Python `if` on a tensor: converted by autograph
+            return x * 2
+        return x
+
+    f(tf.constant(1.0))
+    return time.time()

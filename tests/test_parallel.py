@@ -13,6 +13,7 @@ from factories import (
     note_threads,
     side_by_side_probe,
     spawned_after,
+    spawned_autograph,
     spawned_big,
     spawned_die,
     spawned_raise,
@@ -43,8 +44,8 @@ def _within(seconds: float, fn: Any) -> dict[str, Any]:
 
 
 def test_spawned_returns_and_its_process_leaves_without_the_interpreters_teardown():
-    """The process sends its result and ends by ``os._exit``: an exit handler that would hang its teardown
-    for a minute never runs, so the call returns (and the process is gone) at once."""
+    """The process sends its result and ends by ``os._exit``: a thread that would hold its teardown for a
+    minute is not waited for, so the call returns (and the process is gone) at once."""
     job = Spawned(spawned_value, 21)
     t0 = time.monotonic()
     out = _within(30, job.result)
@@ -112,3 +113,11 @@ def test_a_loader_process_caps_mallocs_arenas_at_its_threads():
     if heaps[0] == -1:
         pytest.skip("not glibc: no malloc_info, and no arenas to cap")
     assert heaps == [5, 1, 2]
+
+
+def test_a_spawned_process_runs_its_exit_handlers_before_it_leaves(tmp_path):
+    """``os._exit`` skips the interpreter's teardown but not the exit handlers the call registered:
+    tensorflow's autograph removes the module it wrote for a traced function (else one is left in /tmp
+    per verify run)."""
+    done = Spawned(spawned_autograph, str(tmp_path)).result()
+    assert done > 0 and list(tmp_path.iterdir()) == []
