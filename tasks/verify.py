@@ -355,13 +355,20 @@ _GATE: Any = None
 
 
 def _install_gate(gate: Any) -> None:
-    """Process initializer of a staggered RLDS loader: the event it waits on before it reads.
+    """The event a staggered RLDS loader waits on before it reads.
 
     An initializer's arguments are the only way to hand a spawned worker an event (a call's cannot be).
-    Also caps malloc's arenas at the cores (see :func:`limit_threads`: tensorflow's peak ~0.15 GB lower).
     """
     global _GATE
     _GATE = gate
+
+
+def _staggered_rlds_setup(gate: Any) -> None:
+    """Process initializer of a staggered RLDS loader: its gate, and malloc's arenas capped at the cores.
+
+    See :func:`limit_threads` (tensorflow's peak ~0.15 GB lower).
+    """
+    _install_gate(gate)
     _cap_malloc_arenas(len(os.sched_getaffinity(0)))
 
 
@@ -463,7 +470,7 @@ def _staggered(
     gate = multiprocessing.get_context("spawn").Event()
     hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
     hdf5 = Spawned(fn, hdf5_job, *args)
-    rlds = Spawned(fn, rlds_job, *args, initializer=_install_gate, initargs=(gate,))
+    rlds = Spawned(fn, rlds_job, *args, initializer=_staggered_rlds_setup, initargs=(gate,))
     try:
         try:
             hdf5_result = hdf5.result()  # its process (torch's memory) is gone once this returns

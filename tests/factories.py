@@ -211,6 +211,7 @@ def malloc_heaps(cap: int | None) -> int:
     import ctypes.util
     import tempfile
     import threading
+    from pathlib import Path
 
     from tasks.verify import _cap_malloc_arenas
 
@@ -240,7 +241,7 @@ def malloc_heaps(cap: int | None) -> int:
         fp = libc.fopen(f.name.encode(), b"w")
         libc.malloc_info(0, fp)
         libc.fclose(fp)
-        return open(f.name).read().count("<heap nr=")
+        return Path(f.name).read_text().count("<heap nr=")
 
 
 def spawned_unpicklable() -> Any:
