@@ -261,8 +261,9 @@ def _masks(finalized: dict[str, dict[str, Any]]) -> dict[str, list[bool]]:
 def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: dict[str, Any]) -> dict[str, Any]:
     """``stats.json`` + Octo's ``dataset_statistics_<hash>.json`` + LeRobot's ``meta/stats.json``, train only.
 
-    Merges the train episodes' cached partials (no episode data is read). With no train episode
-    nothing is written.
+    Merges the train episodes' cached partials (no episode data is read), one episode's at a time
+    into each key's :class:`tasks.stats.Merger`: time linear in the episodes, memory that of one
+    episode's partials. With no train episode nothing is written.
 
     Returns:
         A summary for the report: the files written, transitions and trajectories.
@@ -271,14 +272,14 @@ def write_stats(episodes: dict[str, dict[str, Any]], staging: Path, cfg_stats: d
     train = {eid: e for eid, e in sorted(episodes.items()) if e["split"] == Split.TRAIN.value}
     if not train:
         return {"files": [], "num_trajectories": 0, "num_transitions": 0, "seconds": 0.0}
-    by_key: dict[str, list[Any]] = {}
+    by_key: dict[str, stats_mod.Merger] = {}  # each key's running merge: memory stays one episode's partials
     transitions = 0
     for e in train.values():
         doc = json.loads(Path(e["partials"]).read_text())
         for key, partial in doc["partials"].items():
-            by_key.setdefault(key, []).append(stats_mod.partial_from_json(partial))
+            by_key.setdefault(key, stats_mod.Merger()).add(stats_mod.partial_from_json(partial))
         transitions += _steps(doc)
-    finalized = {k: stats_mod.finalize(stats_mod.merge_all(v)) for k, v in sorted(by_key.items())}
+    finalized = {k: stats_mod.finalize(m.result()) for k, m in sorted(by_key.items())}
     masks = _masks(finalized)
     counts = {"num_transitions": transitions, "num_trajectories": len(train)}
     ours = stats_mod.stats_json(finalized, masks, **counts, episodes=list(train), alpha=cfg_stats["relative_accuracy"])

@@ -25,8 +25,7 @@ import hashlib
 import math
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
-from functools import reduce
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -108,17 +107,12 @@ def sketch(values: np.ndarray, alpha: float = ALPHA, min_positive: float = MIN_P
     return Sketch(alpha, min_positive, positive, negative, int(np.count_nonzero(np.abs(v) <= min_positive)))
 
 
-def _merge_store(a: Store, b: Store) -> Store:
-    counts = Counter(dict(a))
-    counts.update(dict(b))  # adds counts
-    return tuple(sorted(counts.items()))
-
-
-def _merge_sketch(a: Sketch, b: Sketch) -> Sketch:
+def _check_params(a: Sketch, b: Sketch) -> None:
     if (a.alpha, a.min_positive) != (b.alpha, b.min_positive):
-        raise ValueError(f"cannot merge sketches of different (alpha, min_positive): {a.alpha, a.min_positive}")
-    positive, negative = _merge_store(a.positive, b.positive), _merge_store(a.negative, b.negative)
-    return Sketch(a.alpha, a.min_positive, positive, negative, a.zero + b.zero)
+        raise ValueError(
+            f"cannot merge sketches of different (alpha, min_positive): {a.alpha, a.min_positive} "
+            f"and {b.alpha, b.min_positive}"
+        )
 
 
 def _floats(values: Iterable, none_as: float) -> tuple[float, ...]:
@@ -175,7 +169,8 @@ def vector_partial(x: np.ndarray, key: str, alpha: float = ALPHA) -> VectorParti
     return VectorPartial((t,) * d, *(tuple(a.tolist()) for a in (mean, m2, lo, hi)), sketches)
 
 
-def _merge_vector(a: VectorPartial, b: VectorPartial) -> VectorPartial:
+def _merge_moments(a: VectorPartial, b: VectorPartial) -> VectorPartial:
+    """Counts, moments and bounds of ``a`` and ``b`` merged; the sketches left empty (see :func:`_merge_vectors`)."""
     if len(a.count) != len(b.count):
         raise ValueError(f"cannot merge partials of {len(a.count)} and {len(b.count)} dimensions")
     na, nb = np.array(a.count, dtype=np.float64), np.array(b.count, dtype=np.float64)
@@ -185,8 +180,7 @@ def _merge_vector(a: VectorPartial, b: VectorPartial) -> VectorPartial:
     m2 = np.array(a.m2) + np.array(b.m2) + np.divide((mb - ma) ** 2 * (na * nb), n, out=np.zeros_like(n), where=n > 0)
     count = tuple(x + y for x, y in zip(a.count, b.count, strict=True))
     lo, hi = np.minimum(a.min, b.min).tolist(), np.maximum(a.max, b.max).tolist()
-    sketches = tuple(_merge_sketch(x, y) for x, y in zip(a.sketches, b.sketches, strict=True))
-    return VectorPartial(count, tuple(mean.tolist()), tuple(m2.tolist()), tuple(lo), tuple(hi), sketches)
+    return VectorPartial(count, tuple(mean.tolist()), tuple(m2.tolist()), tuple(lo), tuple(hi), ())
 
 
 @dataclass(frozen=True)
@@ -268,22 +262,79 @@ Partial = VectorPartial | DepthPartial | ImagePartial
 
 def merge(a: Partial, b: Partial) -> Partial:
     """Merge two partials of the same kind and shape into the partial of the concatenated data."""
-    if type(a) is not type(b):
-        raise TypeError(f"cannot merge {type(a).__name__} with {type(b).__name__}")
-    if isinstance(a, VectorPartial):
-        return _merge_vector(a, b)
-    if isinstance(a, DepthPartial):
-        return DepthPartial(_merge_vector(a.values, b.values), a.invalid + b.invalid)
+    return merge_all([a, b])
+
+
+class Merger:
+    """Folds the partials of one key, in the order added, into the partial of their concatenated data.
+
+    Bounded memory whatever the number of partials: it keeps one running partial (counts, moments
+    by Chan et al.'s update, bounds) and each dimension's bucket counts, not the partials added; so
+    a merge of n partials is linear in n (a pairwise reduction re-sorts the growing buckets at every
+    pair). The result is :func:`merge`'s pair by pair in the same order, bit for bit (bucket counts
+    are integers; the moments fold in the same order).
+    """
+
+    def __init__(self) -> None:
+        self._kind: type | None = None
+        self._first: Partial | None = None
+        self._moments: VectorPartial | None = None
+        self._buckets: list[tuple[Counter[int], Counter[int]]] = []
+        self._zero: list[int] = []
+        self._invalid = 0
+        self._image: ImagePartial | None = None
+
+    def add(self, p: Partial) -> None:
+        """Fold one more partial in (TypeError on another kind; ValueError on other dimensions or alpha)."""
+        if self._kind is None:
+            self._kind, self._first = type(p), p
+        elif type(p) is not self._kind:
+            raise TypeError(f"cannot merge {self._kind.__name__} with {type(p).__name__}")
+        if isinstance(p, ImagePartial):
+            self._image = p if self._image is None else _merge_images(self._image, p)
+            return
+        v = p.values if isinstance(p, DepthPartial) else p
+        self._invalid += p.invalid if isinstance(p, DepthPartial) else 0
+        if self._moments is None:
+            self._moments = replace(v, sketches=())
+            self._buckets = [(Counter(), Counter()) for _ in v.sketches]
+            self._zero = [0] * len(v.sketches)
+        else:
+            self._moments = _merge_moments(self._moments, v)  # raises on other dimensions
+        reference = self._first.values if isinstance(self._first, DepthPartial) else self._first
+        for j, sk in enumerate(v.sketches):
+            _check_params(reference.sketches[j], sk)
+            self._buckets[j][0].update(dict(sk.positive))  # adds counts
+            self._buckets[j][1].update(dict(sk.negative))
+            self._zero[j] += sk.zero
+
+    def result(self) -> Partial:
+        """The merged partial (ValueError when nothing was added)."""
+        if self._kind is None:
+            raise ValueError("merge_all needs at least one partial (is the train split empty?)")
+        if self._image is not None:
+            return self._image
+        assert self._moments is not None
+        reference = self._first.values if isinstance(self._first, DepthPartial) else self._first
+        sketches = tuple(
+            Sketch(ref.alpha, ref.min_positive, tuple(sorted(pos.items())), tuple(sorted(neg.items())), zero)
+            for ref, (pos, neg), zero in zip(reference.sketches, self._buckets, self._zero, strict=True)
+        )
+        values = replace(self._moments, sketches=sketches)
+        return DepthPartial(values, self._invalid) if self._kind is DepthPartial else values
+
+
+def _merge_images(a: ImagePartial, b: ImagePartial) -> ImagePartial:
     hist = tuple(tuple(x + y for x, y in zip(ha, hb, strict=True)) for ha, hb in zip(a.hist, b.hist, strict=True))
     return ImagePartial(a.frames + b.frames, hist)
 
 
 def merge_all(partials: Iterable[Partial]) -> Partial:
-    """Merge one or more partials; ValueError on none."""
-    items = list(partials)
-    if not items:
-        raise ValueError("merge_all needs at least one partial (is the train split empty?)")
-    return reduce(merge, items)
+    """Merge one or more partials in order (a :class:`Merger`'s fold); ValueError on none."""
+    merger = Merger()
+    for p in partials:
+        merger.add(p)
+    return merger.result()
 
 
 def partial_from_json(d: dict) -> Partial:

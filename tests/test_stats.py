@@ -110,6 +110,27 @@ def test_sketch_merge_is_bit_identical_to_sketch_of_union():
     assert merged.count == 5000 + 3109
 
 
+def test_merging_many_in_one_fold_equals_merging_pair_by_pair():
+    """merge_all folds partials into one running partial and bucket counts: the pairwise reduction's partial."""
+    data = [RNG.standard_cauchy(size=(n, 4)) * 10.0 ** RNG.integers(-3, 4) for n in (1, 40, 7, 300)]
+    vectors = [vector_partial(x, "a") for x in data]
+    pairwise = vectors[0]
+    for v in vectors[1:]:
+        pairwise = merge(pairwise, v)
+    merged = merge_all(vectors)
+    assert merged == pairwise  # counts, moments, bounds and every bucket count, bit for bit
+    assert merged.sketches[2] == sketch(np.concatenate([x[:, 2] for x in data]))
+    depths = [depth_partial(RNG.uniform(0, 3, size=(n, 4, 5)).round(1).astype(np.float32), every=1) for n in (2, 5, 3)]
+    both = merge_all(depths)
+    assert both == merge(merge(depths[0], depths[1]), depths[2])
+    assert both.invalid == sum(d.invalid for d in depths) > 0  # rounding to 0.1 makes zeros (invalid pixels)
+    assert merge_all([vectors[1]]) == vectors[1]
+    with pytest.raises(TypeError, match="VectorPartial with DepthPartial"):
+        merge_all([vectors[0], depths[0]])
+    with pytest.raises(ValueError, match="alpha"):
+        merge_all([vectors[0], vectors[1], vector_partial(data[2], "a", alpha=0.01)])
+
+
 def test_errors_name_the_key_and_refuse_bad_merges():
     with pytest.raises(ValueError, match="joint_positions.*non-finite"):
         vector_partial(np.array([[0.0, np.nan]]), "joint_positions")
