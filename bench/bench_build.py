@@ -9,6 +9,8 @@ Prints, from one run:
   each RGB frame once and write RGB and float32 depth once with HDF5 gzip level 4, on both cores (also
   with the resize to the export size, which both exports need, as a second figure);
 - the build's peak resident memory (this process and its worker processes) at 10 and 100 episodes.
+- the CPU seconds (user + system) the build and the floor use, by process role: their ratio is what
+  the build's wall time could reach against the floor's with both cores busy throughout.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix.
 
@@ -50,6 +52,10 @@ class _Sampler:
         self.me = psutil.Process()
         self.peak: dict[str, Any] = {"self_mb": 0.0, "total_mb": 0.0, "largest_child_mb": 0.0}
         self.peak |= {"largest_child": "", "at_peak": ""}
+        self._cpu: dict[int, list[Any]] = {}  # pid -> [role, cpu seconds at first sight, last seen, sightings]
+        self._me_cpu0 = _cpu_s(self.me)
+        self._sampler_cpu = 0.0
+        self._started = False  # the processes of the first sample (the Prefect server) count from there
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -57,16 +63,19 @@ class _Sampler:
         import psutil
 
         while not self._stop.wait(0.05):
+            self._sampler_cpu = time.thread_time()
             try:
                 me = self.me.memory_info().rss / 2**20
                 kids = []
                 for c in self.me.children(recursive=True):
                     try:
                         kids.append((c.memory_info().rss / 2**20, c))
+                        self._account(c)
                     except psutil.Error:
                         pass
             except psutil.Error:
                 continue
+            self._started = True
             top, child = max(kids, key=lambda x: x[0], default=(0.0, None))
             if child is not None and top > self.peak["largest_child_mb"]:
                 self.peak["largest_child"] = _role(child)
@@ -82,6 +91,35 @@ class _Sampler:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
+        self.peak["cpu"] = self.cpu()
+
+    def _account(self, proc: Any) -> None:
+        """Note a descendant's CPU seconds; a process already running at the start counts from there.
+
+        Its role is looked up again every 20 sightings (a verify loader's process maps tensorflow or
+        torch only once it imported them).
+        """
+        now = _cpu_s(proc)
+        entry = self._cpu.get(proc.pid)
+        if entry is None:
+            entry = self._cpu[proc.pid] = ["?", now if not self._started else 0.0, now, 0]
+        entry[2] = now
+        if entry[3] % 20 == 0:
+            entry[0] = _role(proc)
+        entry[3] += 1
+
+    def cpu(self) -> dict[str, float]:
+        """CPU seconds since the start by role: ``build process`` (less this sampler's thread), then each child role."""
+        out = {"build process": round(_cpu_s(self.me) - self._me_cpu0 - self._sampler_cpu, 1)}
+        for role, first, last, _ in self._cpu.values():
+            out[role] = round(out.get(role, 0.0) + last - first, 1)
+        return out
+
+
+def _cpu_s(proc: Any) -> float:
+    """A process's own CPU seconds, user + system (its children are counted as processes of their own)."""
+    t = proc.cpu_times()
+    return t.user + t.system
 
 
 def _role(proc: Any) -> str:
@@ -122,8 +160,9 @@ def _exported(stream: Any, control_hz: int) -> np.ndarray:
     return stream.data[np.searchsorted(ts, steps, side="right") - 1]
 
 
-def _floor_episode(args: tuple[str, str, bool]) -> int:
-    """Encode-floor work of one raw episode; returns bytes written."""
+def _floor_episode(args: tuple[str, str, bool]) -> tuple[int, float]:
+    """Encode-floor work of one raw episode; returns bytes written and the CPU seconds it took."""
+    t0 = time.process_time()
     import cv2
 
     from tasks.config import load_pipeline_config
@@ -151,17 +190,18 @@ def _floor_episode(args: tuple[str, str, bool]) -> int:
             f.create_dataset(m.name, data=data, chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4)
     n = out.stat().st_size
     out.unlink()
-    return n
+    return n, time.process_time() - t0
 
 
-def encode_floor(files: list[Path], work: Path, resize: bool) -> float:
+def encode_floor(files: list[Path], work: Path, resize: bool) -> tuple[float, float]:
+    """The floor's wall seconds on two worker processes, and the CPU seconds its episodes took."""
     work.mkdir(parents=True, exist_ok=True)
     jobs = [(str(p), str(work / f"{i}.h5"), resize) for i, p in enumerate(files)]
     with ProcessPoolExecutor(2) as pool:
         list(pool.map(_floor_episode, jobs[:2]))  # warm the workers' imports, outside the timing
         t0 = time.perf_counter()
-        list(pool.map(_floor_episode, jobs))
-        return time.perf_counter() - t0
+        done = list(pool.map(_floor_episode, jobs))
+        return time.perf_counter() - t0, sum(cpu for _, cpu in done)
 
 
 def _subset(src: Path, dest: Path, n: int) -> Path:
@@ -200,8 +240,8 @@ def main() -> None:
         raw, calib = work / "sim" / "raw", work / "sim" / "calib"
         files = sorted(raw.rglob("*.h5"))
         raw_mb = sum(p.stat().st_size for p in files) / 1e6
-        floor = encode_floor(files, work / "floor", resize=False)
-        floor_resized = encode_floor(files, work / "floor", resize=True)
+        floor, _ = encode_floor(files, work / "floor", resize=False)
+        floor_resized, floor_cpu = encode_floor(files, work / "floor", resize=True)
         small = _build(_subset(raw, work / "raw-small", args.small), calib, work / "out-small")
         big = _build(raw, calib, work / "out-big")
     finally:
@@ -227,6 +267,14 @@ def main() -> None:
     print(f"  with the resize    {floor_resized:8.1f} s  (frames at the export size, as both exports carry them)")
     print(f"ratio cold / floor   {big['wall'] / floor:8.2f}  (target <= 1.5); against the resized floor "
           f"{big['wall'] / floor_resized:.2f}")  # fmt: skip
+    cpu = big["cpu"]
+    build_cpu = sum(cpu.values())
+    roles = ", ".join(f"{k} {v:.0f}" for k, v in sorted(cpu.items(), key=lambda x: -x[1]))
+    print(f"CPU seconds          build {build_cpu:.0f} ({roles}); the resized floor {floor_cpu:.0f}")
+    busy = build_cpu / big["wall"] / 2
+    print(f"ratio of CPU seconds {build_cpu / floor_cpu:8.2f}  (cores busy: the build {busy:.0%}, "
+          f"the resized floor {floor_cpu / floor_resized / 2:.0%}); with both cores busy throughout, this work takes "
+          f">= {build_cpu / 2:.1f} s = {build_cpu / 2 / floor_resized:.2f}x the resized floor")  # fmt: skip
     peak_small, peak_big = small["total_mb"], big["total_mb"]
     for n, r in ((args.small, small), (args.episodes, big)):
         print(f"peak RSS {n:3d} episodes {r['total_mb']:7.0f} MB with every worker and the Prefect server "
