@@ -11,6 +11,8 @@ Prints, from one run:
 - the build's peak resident memory (this process and its worker processes) at 10 and 100 episodes.
 - the CPU seconds (user + system) the build and the floor use, by process role: their ratio is what
   the build's wall time could reach against the floor's with both cores busy throughout.
+The resized floor runs before the builds and again after them, and counts as the mean of the two: the
+machine's speed drifts by 15-25% within minutes, and both runs are printed.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix.
 
@@ -241,9 +243,10 @@ def main() -> None:
         files = sorted(raw.rglob("*.h5"))
         raw_mb = sum(p.stat().st_size for p in files) / 1e6
         floor, _ = encode_floor(files, work / "floor", resize=False)
-        floor_resized, floor_cpu = encode_floor(files, work / "floor", resize=True)
+        resized_before = encode_floor(files, work / "floor", resize=True)
         small = _build(_subset(raw, work / "raw-small", args.small), calib, work / "out-small")
         big = _build(raw, calib, work / "out-big")
+        resized_after = encode_floor(files, work / "floor", resize=True)  # again: the machine's speed drifts
     finally:
         shutil.rmtree(work, ignore_errors=True)
     stages = big["stages"]
@@ -264,13 +267,17 @@ def main() -> None:
           f"export pass ({in_pass:.1f} s: {rlds_ws:.1f} of {hdf5_ws + rlds_ws:.1f} worker seconds) + the assembly "
           f"({stages['export_rlds']['seconds']:.1f} s)")  # fmt: skip
     print(f"encode floor         {floor:8.1f} s  (read raw frames, PNG-encode RGB, HDF5 gzip 4 RGB + depth, 2 cores)")
-    print(f"  with the resize    {floor_resized:8.1f} s  (frames at the export size, as both exports carry them)")
+    floor_resized = (resized_before[0] + resized_after[0]) / 2
+    floor_cpu = (resized_before[1] + resized_after[1]) / 2
+    print(f"  with the resize    {floor_resized:8.1f} s  (frames at the export size, as both exports carry them; "
+          f"the mean of {resized_before[0]:.1f} s before the builds and {resized_after[0]:.1f} s after)")  # fmt: skip
     print(f"ratio cold / floor   {big['wall'] / floor:8.2f}  (target <= 1.5); against the resized floor "
           f"{big['wall'] / floor_resized:.2f}")  # fmt: skip
     cpu = big["cpu"]
     build_cpu = sum(cpu.values())
     roles = ", ".join(f"{k} {v:.0f}" for k, v in sorted(cpu.items(), key=lambda x: -x[1]))
-    print(f"CPU seconds          build {build_cpu:.0f} ({roles}); the resized floor {floor_cpu:.0f}")
+    print(f"CPU seconds          build {build_cpu:.0f} ({roles}); the resized floor {floor_cpu:.0f} "
+          f"({resized_before[1]:.0f} before, {resized_after[1]:.0f} after)")  # fmt: skip
     busy = build_cpu / big["wall"] / 2
     print(f"ratio of CPU seconds {build_cpu / floor_cpu:8.2f}  (cores busy: the build {busy:.0%}, "
           f"the resized floor {floor_cpu / floor_resized / 2:.0%}); with both cores busy throughout, this work takes "
