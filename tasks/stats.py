@@ -170,7 +170,7 @@ def vector_partial(x: np.ndarray, key: str, alpha: float = ALPHA) -> VectorParti
 
 
 def _merge_moments(a: VectorPartial, b: VectorPartial) -> VectorPartial:
-    """Counts, moments and bounds of ``a`` and ``b`` merged; the sketches left empty (see :func:`_merge_vectors`)."""
+    """Counts, moments and bounds of ``a`` and ``b`` merged; no sketches (:class:`Merger` adds their buckets)."""
     if len(a.count) != len(b.count):
         raise ValueError(f"cannot merge partials of {len(a.count)} and {len(b.count)} dimensions")
     na, nb = np.array(a.count, dtype=np.float64), np.array(b.count, dtype=np.float64)
@@ -277,7 +277,7 @@ class Merger:
 
     def __init__(self) -> None:
         self._kind: type | None = None
-        self._first: Partial | None = None
+        self._first: VectorPartial | DepthPartial | None = None
         self._moments: VectorPartial | None = None
         self._buckets: list[tuple[Counter[int], Counter[int]]] = []
         self._zero: list[int] = []
@@ -286,27 +286,32 @@ class Merger:
 
     def add(self, p: Partial) -> None:
         """Fold one more partial in (TypeError on another kind; ValueError on other dimensions or alpha)."""
-        if self._kind is None:
-            self._kind, self._first = type(p), p
-        elif type(p) is not self._kind:
+        if self._kind is not None and type(p) is not self._kind:
             raise TypeError(f"cannot merge {self._kind.__name__} with {type(p).__name__}")
         if isinstance(p, ImagePartial):
             self._image = p if self._image is None else _merge_images(self._image, p)
+            self._kind = ImagePartial
             return
         v = p.values if isinstance(p, DepthPartial) else p
-        self._invalid += p.invalid if isinstance(p, DepthPartial) else 0
         if self._moments is None:
-            self._moments = replace(v, sketches=())
+            moments = replace(v, sketches=())
             self._buckets = [(Counter(), Counter()) for _ in v.sketches]
             self._zero = [0] * len(v.sketches)
-        else:
-            self._moments = _merge_moments(self._moments, v)  # raises on other dimensions
-        reference = self._first.values if isinstance(self._first, DepthPartial) else self._first
+            self._kind, self._first = type(p), p
+        else:  # checked before anything changes: a refused partial leaves the merge as it was
+            moments = _merge_moments(self._moments, v)  # raises on other dimensions
+            for ref, sk in zip(self._reference().sketches, v.sketches, strict=True):
+                _check_params(ref, sk)
+        self._moments = moments
+        self._invalid += p.invalid if isinstance(p, DepthPartial) else 0
         for j, sk in enumerate(v.sketches):
-            _check_params(reference.sketches[j], sk)
             self._buckets[j][0].update(dict(sk.positive))  # adds counts
             self._buckets[j][1].update(dict(sk.negative))
             self._zero[j] += sk.zero
+
+    def _reference(self) -> VectorPartial:
+        """The first partial's vector statistics (its sketches' alpha and min_positive are the merge's)."""
+        return self._first.values if isinstance(self._first, DepthPartial) else self._first  # type: ignore[return-value]
 
     def result(self) -> Partial:
         """The merged partial (ValueError when nothing was added)."""
@@ -315,10 +320,9 @@ class Merger:
         if self._image is not None:
             return self._image
         assert self._moments is not None
-        reference = self._first.values if isinstance(self._first, DepthPartial) else self._first
         sketches = tuple(
             Sketch(ref.alpha, ref.min_positive, tuple(sorted(pos.items())), tuple(sorted(neg.items())), zero)
-            for ref, (pos, neg), zero in zip(reference.sketches, self._buckets, self._zero, strict=True)
+            for ref, (pos, neg), zero in zip(self._reference().sketches, self._buckets, self._zero, strict=True)
         )
         values = replace(self._moments, sketches=sketches)
         return DepthPartial(values, self._invalid) if self._kind is DepthPartial else values

@@ -19,6 +19,7 @@ from tasks.stats import (
     QUANTILES,
     STAT_FIELDS,
     DepthPartial,
+    Merger,
     VectorPartial,
     depth_partial,
     finalize,
@@ -129,6 +130,13 @@ def test_merging_many_in_one_fold_equals_merging_pair_by_pair():
         merge_all([vectors[0], depths[0]])
     with pytest.raises(ValueError, match="alpha"):
         merge_all([vectors[0], vectors[1], vector_partial(data[2], "a", alpha=0.01)])
+    merger = Merger()  # a refused partial leaves the merge as it was
+    for v in vectors[:2]:
+        merger.add(v)
+    for bad in (vector_partial(data[2], "a", alpha=0.01), vector_partial(data[2][:, :3], "a"), depths[0]):
+        with pytest.raises((ValueError, TypeError)):
+            merger.add(bad)
+    assert merger.result() == merge(vectors[0], vectors[1])
 
 
 def test_errors_name_the_key_and_refuse_bad_merges():
