@@ -16,7 +16,8 @@ machine's speed drifts by 15-25% within minutes, and both runs are printed.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix.
 
-Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--image-size 96]
+Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--image-size 96] [--pipeline PATH]
+(``--pipeline``: another pipeline.yaml for the builds, e.g. to measure a setting; the floor is the same.)
 """
 
 from __future__ import annotations
@@ -138,18 +139,16 @@ def _role(proc: Any) -> str:
     return "python"
 
 
-def child_build(raw: Path, calib: Path, out: Path) -> None:
+def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
     from flows.prefect_env import configure
 
     configure(prefect_home=out.parent / f"prefect-{out.name}")
     from prefect.testing.utilities import prefect_test_harness
 
     from flows.build import run_build
-    from tasks.paths import DEFAULT_PIPELINE
-
     with prefect_test_harness(server_startup_timeout=120), _Sampler() as mem:
         t0 = time.perf_counter()
-        rep = run_build(raw, calib, out, DEFAULT_PIPELINE)
+        rep = run_build(raw, calib, out, config)
         wall = time.perf_counter() - t0
     result = {"wall": wall, "stages": rep["stages"], "summary": rep["summary"], "timing": rep["timing"], **mem.peak}
     print(json.dumps(result))
@@ -215,9 +214,9 @@ def _subset(src: Path, dest: Path, n: int) -> Path:
     return dest
 
 
-def _build(raw: Path, calib: Path, out: Path) -> dict:
+def _build(raw: Path, calib: Path, out: Path, config: Path) -> dict:
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", "TF_ENABLE_ONEDNN_OPTS": "0"}
-    cmd = [sys.executable, __file__, "--child", str(raw), str(calib), str(out)]
+    cmd = [sys.executable, __file__, "--child", str(raw), str(calib), str(out), str(config)]
     run = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if run.returncode != 0:
         raise SystemExit(f"build failed:\n{run.stderr[-4000:]}")
@@ -229,13 +228,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--small", type=int, default=10)
     ap.add_argument("--image-size", type=int, default=96)
-    ap.add_argument("--child", nargs=3, type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--pipeline", type=Path, default=None, help="the builds' pipeline.yaml (default: conf's)")
+    ap.add_argument("--child", nargs=4, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child_build(*args.child)
         return
+    from tasks.paths import DEFAULT_PIPELINE
     from tasks.simulate import simulate
 
+    config = (args.pipeline or DEFAULT_PIPELINE).resolve()
     work = Path(tempfile.mkdtemp(prefix="databuild-bench-build-"))
     try:
         simulate(work / "sim", episodes=args.episodes, seed=3, faults="none", image_size=args.image_size)
@@ -244,8 +246,8 @@ def main() -> None:
         raw_mb = sum(p.stat().st_size for p in files) / 1e6
         floor, _ = encode_floor(files, work / "floor", resize=False)
         resized_before = encode_floor(files, work / "floor", resize=True)
-        small = _build(_subset(raw, work / "raw-small", args.small), calib, work / "out-small")
-        big = _build(raw, calib, work / "out-big")
+        small = _build(_subset(raw, work / "raw-small", args.small), calib, work / "out-small", config)
+        big = _build(raw, calib, work / "out-big", config)
         resized_after = encode_floor(files, work / "floor", resize=True)  # again: the machine's speed drifts
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -256,7 +258,8 @@ def main() -> None:
     rlds_ws = stages["export_rlds"].get("encode_worker_seconds", 0.0)
     in_pass = stages["export_hdf5"]["seconds"] * rlds_ws / max(hdf5_ws + rlds_ws, 1e-9)
     rlds_s = stages["export_rlds"]["seconds"] + in_pass
-    print(f"{args.episodes} episodes at {args.image_size} px, {raw_mb:.1f} MB raw (export size: conf/modalities.yaml)")
+    print(f"{args.episodes} episodes at {args.image_size} px, {raw_mb:.1f} MB raw (export size: conf/modalities.yaml; "
+          f"built with {config})")  # fmt: skip
     print(f"cold build           {big['wall']:8.1f} s  {args.episodes / big['wall']:6.2f} episodes/s  "
           f"{raw_mb / big['wall']:6.2f} MB/s raw  ({big['summary']})")  # fmt: skip
     print(f"  per-episode fan-out {big['timing']['episodes_s']:7.1f} s  (every per-episode stage, on the task runner)")
