@@ -146,6 +146,7 @@ def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
     from prefect.testing.utilities import prefect_test_harness
 
     from flows.build import run_build
+
     with prefect_test_harness(server_startup_timeout=120), _Sampler() as mem:
         t0 = time.perf_counter()
         rep = run_build(raw, calib, out, config)
