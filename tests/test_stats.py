@@ -133,8 +133,13 @@ def test_merging_many_in_one_fold_equals_merging_pair_by_pair():
     merger = Merger()  # a refused partial leaves the merge as it was
     for v in vectors[:2]:
         merger.add(v)
-    for bad in (vector_partial(data[2], "a", alpha=0.01), vector_partial(data[2][:, :3], "a"), depths[0]):
-        with pytest.raises((ValueError, TypeError)):
+    refused = (
+        (vector_partial(data[2], "a", alpha=0.01), ValueError, "alpha"),
+        (vector_partial(data[2][:, :3], "a"), ValueError, "dimensions"),
+        (depths[0], TypeError, "VectorPartial with DepthPartial"),
+    )
+    for bad, error, match in refused:
+        with pytest.raises(error, match=match):
             merger.add(bad)
     assert merger.result() == merge(vectors[0], vectors[1])
 
