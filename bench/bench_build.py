@@ -7,11 +7,13 @@ Prints, from one run:
   plus the shards' assembly);
 - the **encode floor**: read every exported camera frame (one per control step) from raw once, PNG-encode
   each RGB frame once and write RGB and float32 depth once with HDF5 gzip level 4, on both cores (also
-  with the resize to the export size, which both exports need, as a second figure);
+  with the resize to the export size, which both exports need, as a second figure), with OpenCV's PNG
+  and h5py's gzip filter; and the resized floor again with the export's own codecs (zlib's RLE
+  strategy for the PNGs, libdeflate for the gzip chunks), the least work for the exports as built;
 - the build's peak resident memory (this process and its worker processes) at 10 and 100 episodes.
 - the CPU seconds (user + system) the build and the floor use, by process role: their ratio is what
   the build's wall time could reach against the floor's with both cores busy throughout.
-The resized floor runs before the builds and again after them, and counts as the mean of the two: the
+The resized floors run before the builds and again after them, and count as the mean of the two: the
 machine's speed drifts by 15-25% within minutes, and both runs are printed.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix.
@@ -162,19 +164,27 @@ def _exported(stream: Any, control_hz: int) -> np.ndarray:
     return stream.data[np.searchsorted(ts, steps, side="right") - 1]
 
 
-def _floor_episode(args: tuple[str, str, bool]) -> tuple[int, float]:
-    """Encode-floor work of one raw episode; returns bytes written and the CPU seconds it took."""
+def _floor_episode(args: tuple[str, str, bool, str]) -> tuple[int, float]:
+    """Encode-floor work of one raw episode; returns bytes written and the CPU seconds it took.
+
+    ``codecs``: ``stock`` (OpenCV's PNG at level 3 with zlib's default strategy, h5py's gzip filter at
+    level 4: the floor as this benchmark has measured it since it was written) or ``build`` (the
+    export's own: :func:`tasks.rlds.episode.encode_png`, and each frame one chunk made by
+    :func:`tasks.deflate.write_frames`, libdeflate, at level 4).
+    """
     t0 = time.process_time()
     import cv2
 
     from tasks.config import load_pipeline_config
+    from tasks.deflate import create_frames, write_frames
     from tasks.modality_spec import load_modality_spec
     from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
     from tasks.raw_format import read_raw_episode
     from tasks.resize import resize_frames
+    from tasks.rlds.episode import encode_png
     from tasks.vocab import ModalityKind
 
-    raw, out, resize = Path(args[0]), Path(args[1]), args[2]
+    raw, out, resize, codecs = Path(args[0]), Path(args[1]), args[2], args[3]
     spec = load_modality_spec(CONF_ROOT / "modalities.yaml")
     control_hz = load_pipeline_config(DEFAULT_PIPELINE).alignment.control_hz
     ep = read_raw_episode(raw)
@@ -187,18 +197,24 @@ def _floor_episode(args: tuple[str, str, bool]) -> tuple[int, float]:
                 frames = resize_frames(frames, m.export_size, depth=m.kind == ModalityKind.DEPTH)
             if m.kind == ModalityKind.RGB:
                 for frame in frames:
-                    cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+                    if codecs == "build":
+                        encode_png(frame, 3)
+                    else:
+                        cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 3])
             data = frames.astype(np.float32 if m.kind == ModalityKind.DEPTH else np.uint8)
-            f.create_dataset(m.name, data=data, chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4)
+            if codecs == "build":
+                write_frames(create_frames(f, m.name, data.shape, data.dtype, 4), data, 4)
+            else:
+                f.create_dataset(m.name, data=data, chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4)
     n = out.stat().st_size
     out.unlink()
     return n, time.process_time() - t0
 
 
-def encode_floor(files: list[Path], work: Path, resize: bool) -> tuple[float, float]:
+def encode_floor(files: list[Path], work: Path, resize: bool, codecs: str = "stock") -> tuple[float, float]:
     """The floor's wall seconds on two worker processes, and the CPU seconds its episodes took."""
     work.mkdir(parents=True, exist_ok=True)
-    jobs = [(str(p), str(work / f"{i}.h5"), resize) for i, p in enumerate(files)]
+    jobs = [(str(p), str(work / f"{i}.h5"), resize, codecs) for i, p in enumerate(files)]
     with ProcessPoolExecutor(2) as pool:
         list(pool.map(_floor_episode, jobs[:2]))  # warm the workers' imports, outside the timing
         t0 = time.perf_counter()
@@ -247,9 +263,11 @@ def main() -> None:
         raw_mb = sum(p.stat().st_size for p in files) / 1e6
         floor, _ = encode_floor(files, work / "floor", resize=False)
         resized_before = encode_floor(files, work / "floor", resize=True)
+        own_before = encode_floor(files, work / "floor", resize=True, codecs="build")
         small = _build(_subset(raw, work / "raw-small", args.small), calib, work / "out-small", config)
         big = _build(raw, calib, work / "out-big", config)
         resized_after = encode_floor(files, work / "floor", resize=True)  # again: the machine's speed drifts
+        own_after = encode_floor(files, work / "floor", resize=True, codecs="build")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     stages = big["stages"]
@@ -270,22 +288,28 @@ def main() -> None:
     print(f"RLDS export          {rlds_s:8.1f} s  {rlds_s / big['wall']:6.1%} of the build: its records' share of the "
           f"export pass ({in_pass:.1f} s: {rlds_ws:.1f} of {hdf5_ws + rlds_ws:.1f} worker seconds) + the assembly "
           f"({stages['export_rlds']['seconds']:.1f} s)")  # fmt: skip
-    print(f"encode floor         {floor:8.1f} s  (read raw frames, PNG-encode RGB, HDF5 gzip 4 RGB + depth, 2 cores)")
-    floor_resized = (resized_before[0] + resized_after[0]) / 2
-    floor_cpu = (resized_before[1] + resized_after[1]) / 2
-    print(f"  with the resize    {floor_resized:8.1f} s  (frames at the export size, as both exports carry them; "
-          f"the mean of {resized_before[0]:.1f} s before the builds and {resized_after[0]:.1f} s after)")  # fmt: skip
-    print(f"ratio cold / floor   {big['wall'] / floor:8.2f}  (target <= 1.5); against the resized floor "
-          f"{big['wall'] / floor_resized:.2f}")  # fmt: skip
+    print(f"encode floor         {floor:8.1f} s  (read raw frames, PNG-encode RGB, HDF5 gzip 4 RGB + depth, 2 cores; "
+          "OpenCV's PNG at level 3, h5py's gzip filter)")  # fmt: skip
+    floors = {}
+    for name, before, after, what in (
+        ("resized", resized_before, resized_after, "the same codecs"),
+        ("resized, build's codecs", own_before, own_after, "OpenCV's PNG at zlib's RLE strategy, libdeflate chunks"),
+    ):
+        floors[name] = ((before[0] + after[0]) / 2, (before[1] + after[1]) / 2)
+        print(f"  {name + ':':23s} {floors[name][0]:6.1f} s  (frames at the export size, as both exports carry them; "
+              f"{what}; the mean of {before[0]:.1f} s before the builds and {after[0]:.1f} s after; "
+              f"CPU {before[1]:.0f} and {after[1]:.0f} s)")  # fmt: skip
+    ratios = ", ".join(f"the {k} floor {big['wall'] / w:.2f}" for k, (w, _) in floors.items())
+    print(f"ratio cold / floor   {big['wall'] / floor:8.2f}  (target <= 1.5); against {ratios}")
     cpu = big["cpu"]
     build_cpu = sum(cpu.values())
     roles = ", ".join(f"{k} {v:.0f}" for k, v in sorted(cpu.items(), key=lambda x: -x[1]))
-    print(f"CPU seconds          build {build_cpu:.0f} ({roles}); the resized floor {floor_cpu:.0f} "
-          f"({resized_before[1]:.0f} before, {resized_after[1]:.0f} after)")  # fmt: skip
+    print(f"CPU seconds          build {build_cpu:.0f} ({roles})")
     busy = build_cpu / big["wall"] / 2
-    print(f"ratio of CPU seconds {build_cpu / floor_cpu:8.2f}  (cores busy: the build {busy:.0%}, "
-          f"the resized floor {floor_cpu / floor_resized / 2:.0%}); with both cores busy throughout, this work takes "
-          f">= {build_cpu / 2:.1f} s = {build_cpu / 2 / floor_resized:.2f}x the resized floor")  # fmt: skip
+    for k, (w, c) in floors.items():
+        print(f"ratio of CPU seconds {build_cpu / c:8.2f}  against the {k} floor's {c:.0f} (cores busy: the build "
+              f"{busy:.0%}, the floor {c / w / 2:.0%}); with both cores busy throughout, this work takes "
+              f">= {build_cpu / 2:.1f} s = {build_cpu / 2 / w:.2f}x that floor")  # fmt: skip
     peak_small, peak_big = small["total_mb"], big["total_mb"]
     for n, r in ((args.small, small), (args.episodes, big)):
         print(f"peak RSS {n:3d} episodes {r['total_mb']:7.0f} MB with every worker and the Prefect server "

@@ -18,7 +18,7 @@ from tasks.episode import AlignedEpisode, AlignedStream, NativeStream, RawEpisod
 from tasks.timebase import clean_order, host_time_ns
 from tasks.timebase import period_ns as rate_to_period_ns
 
-STAGE_VERSION = 2  # bump when output for the same inputs changes; 2: stacks at their export size at gzip 4
+STAGE_VERSION = 3  # bump when output for the same inputs changes; 2: stacks at export size at gzip 4; 3: libdeflate
 
 FT_STREAM = "force_torque"
 FT_DIM = 6

@@ -1,5 +1,11 @@
 """zlib streams made once and reused: a depth frame is deflated once for both exports.
 
+Every stream is made by :func:`compress`, libdeflate's zlib compressor (the ``deflate`` package):
+about twice as fast as zlib's at the same level, ratios within 1% on camera frames (measured on
+the real D435 frame of ``shared/data/real`` and on simulated ones; ``bench/bench_build.py``), and
+an ordinary zlib stream that HDF5's deflate filter, TFDS's ZLIB tensors and ``zlib.decompress``
+all read. Its output for given bytes and level is fixed by the pinned release.
+
 The HDF5 export writes each depth frame as one gzip chunk (HDF5's deflate filter stores a zlib
 stream of the chunk's bytes); the RLDS export stores the same frame as a ZLIB-encoded TFDS tensor
 (a zlib stream of the same bytes). At the same level the two streams are the same bytes, so
@@ -8,22 +14,31 @@ the HDF5 writer deflates each frame once (:meth:`Deflated.add`, written with
 (:meth:`Deflated.compress`) instead of compressing the frame again.
 
 A stream is looked up by the very bytes it compresses, so a hit is always
-``zlib.compress(data, level)``: whatever reaches :meth:`compress`, the result is the one
+``compress(data, level)``: whatever reaches :meth:`compress`, the result is the one
 compressing would give. Nothing here depends on which frames were added. :meth:`keep` takes a
 stream made earlier (a processed file's chunk, written by :func:`write_frames` at the same level):
 the same bytes, made by the same call.
 
 :func:`write_frames` is the one writer of per-frame gzip chunks (processed camera stacks and the
-HDF5 export's), so that a chunk is always ``zlib.compress(frame, level)``.
+HDF5 export's), so that a chunk is always ``compress(frame, level)``.
 """
 
 from __future__ import annotations
 
-import zlib
-
+import deflate as libdeflate
 import h5py
 import numpy as np
 from h5py._objects import phil
+
+
+def compress(data: bytes, level: int) -> bytes:
+    """The zlib stream of ``data`` at ``level`` (0-9), made by libdeflate."""
+    return bytes(libdeflate.zlib_compress(data, int(level)))
+
+
+def decompress(stream: bytes, size: int) -> bytes:
+    """The ``size`` bytes a zlib stream holds (libdeflate; raises ``deflate.DeflateError`` if it holds other)."""
+    return bytes(libdeflate.zlib_decompress(stream, int(size)))
 
 
 class Deflated:
@@ -39,17 +54,17 @@ class Deflated:
         """Compress ``data`` and keep the stream for a later :meth:`compress` of the same bytes."""
         stream = self._streams.get(data)
         if stream is None:
-            stream = self._streams[data] = zlib.compress(data, self.level)
+            stream = self._streams[data] = compress(data, self.level)
         return stream
 
     def keep(self, data: bytes, stream: bytes) -> None:
-        """Keep ``stream``, made by ``zlib.compress(data, level)`` earlier (a chunk :func:`write_frames` wrote)."""
+        """Keep ``stream``, made by ``compress(data, level)`` earlier (a chunk :func:`write_frames` wrote)."""
         self._streams[data] = stream
 
     def compress(self, data: bytes) -> bytes:
-        """``zlib.compress(data, level)``: the stream kept for these bytes, else compressed now (not kept)."""
+        """``compress(data, level)``: the stream kept for these bytes, else compressed now (not kept)."""
         stream = self._streams.get(data)
-        return zlib.compress(data, self.level) if stream is None else stream
+        return compress(data, self.level) if stream is None else stream
 
     def __len__(self) -> int:
         return len(self._streams)
@@ -72,7 +87,7 @@ def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflate
     frames = np.ascontiguousarray(frames, dtype=frames.dtype.newbyteorder("<"))
     for t in range(frames.shape[0]):
         data = frames[t].tobytes()
-        stream = zlib.compress(data, level) if keep is None else keep.add(data)
+        stream = compress(data, level) if keep is None else keep.add(data)
         put_chunk(ds, t, stream)
 
 

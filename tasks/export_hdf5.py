@@ -3,7 +3,7 @@
 Images and depth are resized to the spec's ``export_size`` here, once, so the RLDS export (built
 from these files) carries bit-identical frames. One modality is in memory at a time. A stack
 already at its export size, dtype and gzip level (a rig that records at the export's resolution:
-the processed file's chunks are ``zlib.compress(frame, 4)``, :mod:`tasks.processed_io`) is copied
+the processed file's chunks are ``tasks.deflate.compress(frame, 4)``, :mod:`tasks.processed_io`) is copied
 chunk by chunk, not deflated again; its frames are inflated only for the statistics and the
 RLDS record.
 """
@@ -11,7 +11,6 @@ RLDS record.
 from __future__ import annotations
 
 import json
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,13 +20,13 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import Deflated, create_frames, get_chunk, put_chunk, write_frames
+from tasks.deflate import Deflated, create_frames, decompress, get_chunk, put_chunk, write_frames
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
 from tasks.vocab import EXPORT_FORMAT, ModalityKind
 
-STAGE_VERSION = 4  # 3: frames resized to the spec's export_size; 4: every frame stack written by write_frames
+STAGE_VERSION = 5  # 3: frames resized to the export_size; 4: every stack by write_frames; 5: libdeflate chunks
 
 
 def dataset_shapes(processed: list[Path], spec: ModalitySpec) -> dict[str, tuple[int, ...]]:
@@ -185,7 +184,9 @@ def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) ->
         mask, chunk = get_chunk(src, t)
         if mask:
             raise ValueError(f"{src.file.filename}: {src.name} chunk {t} is stored unfiltered; rebuild the episode")
-        data = zlib.decompress(chunk)
+        data = decompress(chunk, frames[t].nbytes)
+        if len(data) != frames[t].nbytes:
+            raise ValueError(f"{src.file.filename}: {src.name} chunk {t} holds {len(data)} bytes, not one frame's")
         frames[t] = np.frombuffer(data, src.dtype).reshape(src.shape[1:])
         if keep is not None:
             keep.keep(data, chunk)

@@ -52,7 +52,7 @@ def _put_attrs(obj: h5py.HLObject, attrs: dict[str, Any]) -> None:
 
 
 def put_array(group: h5py.Group, name: str, data: np.ndarray, level: int = FRAME_GZIP_LEVEL) -> h5py.Dataset:
-    """Create a dataset; an image stack one frame per chunk, each ``zlib.compress(frame, level)``."""
+    """Create a dataset; an image stack one frame per chunk, each ``tasks.deflate.compress(frame, level)``."""
     if data.ndim >= 3 and data.shape[0] > 0:
         ds = create_frames(group, name, data.shape, data.dtype, level)
         write_frames(ds, data, level)

@@ -6,10 +6,12 @@ import subprocess
 import sys
 import zlib
 
+import deflate
 import h5py
 import numpy as np
+import pytest
 
-from tasks.deflate import create_frames, get_chunk, write_frames
+from tasks.deflate import compress, create_frames, decompress, get_chunk, write_frames
 from tasks.paths import PROJECT_ROOT
 
 _THREADS = """
@@ -51,7 +53,22 @@ def test_frames_are_one_zlib_stream_each_and_read_back(tmp_path):
         ds = f["depth"]
         assert (ds.compression, ds.compression_opts, ds.chunks, ds.dtype) == ("gzip", 4, (1, 4, 5), np.dtype("<f4"))
         np.testing.assert_array_equal(ds[()], frames)
-        assert [get_chunk(ds, t) for t in range(3)] == [(0, zlib.compress(x.tobytes(), 4)) for x in frames]
+        assert [get_chunk(ds, t) for t in range(3)] == [(0, compress(x.tobytes(), 4)) for x in frames]
+        assert [zlib.decompress(get_chunk(ds, t)[1]) for t in range(3)] == [x.tobytes() for x in frames]
+
+
+def test_streams_are_libdeflates_and_any_zlib_reads_them():
+    """Each stream is libdeflate's at the level (not zlib's: the export's deflate costs about half), an ordinary
+    zlib stream: zlib inflates it, and :func:`decompress` inflates zlib's; a stream of other bytes is refused."""
+    ramp = np.add.outer(np.arange(64), np.arange(64))[..., None] * np.array([1, 2, 3])
+    noise = np.random.default_rng(0).integers(0, 8, (64, 64, 3))
+    data = ((ramp + noise) % 256).astype(np.uint8).tobytes()  # a camera-like frame: smooth, with sensor noise
+    for level in (1, 4, 9):
+        stream = compress(data, level)
+        assert stream == bytes(deflate.zlib_compress(data, level)) and stream != zlib.compress(data, level)
+        assert zlib.decompress(stream) == data and decompress(zlib.compress(data, level), len(data)) == data
+    with pytest.raises(deflate.DeflateError):
+        decompress(compress(data, 4)[:-8], len(data))
 
 
 def test_two_threads_write_chunks_without_crashing(tmp_path):

@@ -21,6 +21,7 @@ import yaml
 from conftest import TEST_PIPELINE
 
 from flows.build import run_build
+from tasks.deflate import compress
 from tasks.modality_spec import load_modality_spec
 from tasks.paths import CONF_ROOT, PROJECT_ROOT
 from tasks.resize import resize_frames
@@ -349,13 +350,14 @@ def test_frames_not_at_the_export_size_are_stored_at_gzip_1_and_deflated_by_the_
             assert src.shape[1:3] != out.shape[1:3]
             assert (src.compression_opts, src.chunks) == (1, (1, *src.shape[1:]))
             frames = out[()]
-            assert _chunks(out) == [zlib.compress(f.tobytes(), 4) for f in frames]
+            assert _chunks(out) == [compress(f.tobytes(), 4) for f in frames]
 
 
 def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: Path, tmp_path: Path, monkeypatch):
     """The reference rig records at the export's sizes (256x256, wrist 128x128): the processed file's camera
-    and depth chunks are ``zlib.compress(frame, 4)`` and go into the export as they are, no frame deflated
+    and depth chunks are ``tasks.deflate.compress(frame, 4)`` and go into the export as they are, no frame deflated
     again; the RLDS record's depth streams are those chunks. At another gzip level every frame is deflated."""
+    import tasks.deflate
     from tasks.deflate import Deflated
     from tasks.export_hdf5 import dataset_shapes, write_export_episode
 
@@ -366,18 +368,18 @@ def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: 
         stored = {c: _chunks(p[f"streams/{c}/data"]) for c in cams}
     for c in cams:
         assert frames[c].shape[1:3] == tuple(next(m for m in SPEC.modalities if m.name == c).export_size)
-        assert stored[c] == [zlib.compress(f.tobytes(), 4) for f in frames[c]]
+        assert stored[c] == [compress(f.tobytes(), 4) for f in frames[c]]
     shapes = dataset_shapes([processed], SPEC)
     sizes = {frames[c][0].nbytes for c in cams}
     deflated_frames: list[int] = []
-    real = zlib.compress
+    real = tasks.deflate.compress
 
-    def counting(data, level=-1):
+    def counting(data, level):
         if len(data) in sizes:
             deflated_frames.append(level)
         return real(data, level)
 
-    monkeypatch.setattr(zlib, "compress", counting)
+    monkeypatch.setattr(tasks.deflate, "compress", counting)
     for level, copied in ((4, True), (5, False)):
         deflated_frames.clear()
         keep = Deflated(level)

@@ -599,14 +599,14 @@ def test_records_from_frames_in_memory_equal_records_read_back(export, built):
 
 def test_deflated_streams_are_what_compressing_gives():
     """A kept stream is returned for the same bytes; other bytes are compressed (and not kept); the level is checked."""
-    import zlib
+    from tasks.deflate import compress
 
     rng = np.random.default_rng(1)
     frames = [rng.random((16, 16), dtype=np.float32).tobytes() for _ in range(3)]
     d = Deflated(4)
-    assert [d.add(f) for f in frames[:2]] == [zlib.compress(f, 4) for f in frames[:2]] and len(d) == 2
+    assert [d.add(f) for f in frames[:2]] == [compress(f, 4) for f in frames[:2]] and len(d) == 2
     assert d.compress(frames[0]) is d.add(frames[0])  # the kept stream itself, not compressed again
-    assert d.compress(frames[2]) == zlib.compress(frames[2], 4) and len(d) == 2
+    assert d.compress(frames[2]) == compress(frames[2], 4) and len(d) == 2
     with pytest.raises(ValueError, match="0..9"):
         Deflated(10)
 

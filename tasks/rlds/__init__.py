@@ -8,6 +8,7 @@ needs without it, so a cached rebuild never pays for the import.
 from __future__ import annotations
 
 #: Bumped when what the RLDS export writes changes (its cache key includes it).
-STAGE_VERSION = 3  # 2: depth as a ZLIB tensor, metadata.json with the mask's names; 3: per-episode records
+STAGE_VERSION = 4  # 2: depth as a ZLIB tensor, metadata.json with the mask's names; 3: per-episode records;
+# 4: PNGs at zlib's run-length strategy, depth streams by libdeflate
 
 __all__ = ["STAGE_VERSION"]
