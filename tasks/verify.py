@@ -363,13 +363,10 @@ def _install_gate(gate: Any) -> None:
     _GATE = gate
 
 
-def _staggered_rlds_setup(gate: Any) -> None:
-    """Process initializer of a staggered RLDS loader: its gate, and malloc's arenas capped at the cores.
-
-    See :func:`limit_threads` (tensorflow's peak ~0.15 GB lower).
-    """
+def _staggered_rlds_setup(gate: Any, threads: int, initializer: Callable[[str, int], None]) -> None:
+    """Process initializer of a staggered RLDS loader: its gate, then ``initializer("rlds", threads)``."""
     _install_gate(gate)
-    _cap_malloc_arenas(len(os.sched_getaffinity(0)))
+    initializer("rlds", threads)
 
 
 def _await_gate() -> None:
@@ -401,6 +398,11 @@ def limit_threads(loader: str, threads: int) -> None:
     on 2 cores then spend more time contending than computing (100 episodes exported at 256 px:
     both at once 33 s, one after the other 31 s, side by side on one thread each 22-25 s). Called
     first in the loader's process, before any op has run (tensorflow's pools are fixed then).
+
+    Read one after the other (:func:`_staggered`), each loader is also faster on its share of the
+    cores than on all of them (100 episodes at 96 px, 2 cores: torch's reading 8.6-9.1 s and 9 CPU
+    seconds on one thread against 9.7-10.7 s and 15-16 on two; tensorflow's 9.6-10.0 s against
+    10.5-12.5 s): the tiny policies' ops are too small to split, and an idle pool spins.
 
     Also caps glibc's malloc arenas at ``threads``: tensorflow's allocations from its many threads
     (tf.data's among them) otherwise spread over arenas that fragment and keep growing, ~150 MB
@@ -454,14 +456,18 @@ def _side_by_side(
 
 
 def _staggered(
-    jobs: list[tuple[str, str]], args: tuple[Any, ...], fn: Callable[..., dict[str, Any]] = _verify_loader
+    jobs: list[tuple[str, str]],
+    args: tuple[Any, ...],
+    fn: Callable[..., dict[str, Any]] = _verify_loader,
+    initializer: Callable[[str, int], None] = limit_threads,
 ) -> list[dict[str, Any]]:
     """Each loader in a process of its own; the RLDS one is set up while the HDF5 one reads, and reads after it.
 
     The memory-lean way (``export.verify_side_by_side: false``, the default): tensorflow's ~5 s
     start-up (import, dataset opened, pipeline traced) fills the core the torch loader leaves idle,
-    and the two never read at once (both reading peak together ~0.35 GB higher). ``fn``: the loader
-    call (tests substitute one).
+    and the two never read at once (both reading peak together ~0.35 GB higher). Each computes on
+    its share of the cores, as side by side (:func:`limit_threads`: faster so, even alone).
+    ``fn`` and ``initializer``: the loader call and the thread limit (tests substitute them).
     """
     import multiprocessing
 
@@ -469,8 +475,9 @@ def _staggered(
 
     gate = multiprocessing.get_context("spawn").Event()
     hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
-    hdf5 = Spawned(fn, hdf5_job, *args)
-    rlds = Spawned(fn, rlds_job, *args, initializer=_staggered_rlds_setup, initargs=(gate,))
+    threads = max(1, len(os.sched_getaffinity(0)) // len(jobs))  # each its share, as side by side
+    hdf5 = Spawned(fn, hdf5_job, *args, initializer=initializer, initargs=("hdf5", threads))
+    rlds = Spawned(fn, rlds_job, *args, initializer=_staggered_rlds_setup, initargs=(gate, threads, initializer))
     try:
         try:
             hdf5_result = hdf5.result()  # its process (torch's memory) is gone once this returns

@@ -116,7 +116,7 @@ def staggered_probe(job: tuple[str, str], log: str, fail: bool) -> dict[str, Any
             note("hdf5-process-alive")
         except ProcessLookupError:
             note("hdf5-process-gone")
-    return {"loader": loader, "targets": []}
+    return {"loader": loader, "targets": [], "threads": _THREADS.get(loader)}
 
 
 def spawned_value(x: int) -> int:

@@ -557,10 +557,11 @@ def test_loaders_in_their_own_processes_give_the_result_of_one_process(export, r
 def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_path, fail):
     """The RLDS loader's process starts with the HDF5 one's but passes the gate only once that one is done and
     its process gone; when the HDF5 loader fails, its error is raised and the RLDS one's process ended (nothing
-    hangs, nothing is left running)."""
+    hangs, nothing is left running). Each computes on its share of the cores (one thread each on two), as side by
+    side: one after the other, each loader is faster on it than on every core."""
     import threading
 
-    from factories import staggered_probe
+    from factories import note_threads, staggered_probe
 
     from tasks.verify import _staggered
 
@@ -569,7 +570,8 @@ def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_p
 
     def run() -> None:
         try:
-            out["result"] = _staggered([("rlds", "r"), ("hdf5", "h")], (str(log), fail), fn=staggered_probe)
+            jobs = [("rlds", "r"), ("hdf5", "h")]
+            out["result"] = _staggered(jobs, (str(log), fail), fn=staggered_probe, initializer=note_threads)
         except Exception as exc:  # noqa: BLE001 - checked below
             out["error"] = exc
 
@@ -586,6 +588,8 @@ def test_staggered_rlds_loader_starts_at_once_and_reads_after_the_hdf5_one(tmp_p
             os.kill(rlds_pid, 0)  # ended with the failure, not left reading
     else:
         assert [r["loader"] for r in out["result"]] == ["rlds", "hdf5"]  # in the jobs' order
+        share = max(1, len(os.sched_getaffinity(0)) // 2)
+        assert [r["threads"] for r in out["result"]] == [share, share]
         assert when["rlds reading"] >= when["hdf5 done"]
         assert "rlds hdf5-process-gone" in when  # its memory is freed before the RLDS loader's grows
 
