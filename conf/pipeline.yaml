@@ -81,6 +81,6 @@ runner:
   kind: processes                # Prefect's process pool (h5py serialises threads on one lock); threads; or dask
   address: null                  # dask: scheduler address (tcp://host:8786); null starts a LocalCluster of max_workers
   max_workers: 2                 # task runs at once; also the export's and RLDS writer's worker processes
-  episodes_per_task: auto        # episodes per task run through every per-episode stage; auto: ~4 task runs per worker
+  episodes_per_task: auto        # episodes per task run through every per-episode stage; auto: shrinking batches (large first, single episodes last)
   min_free_mb: 1024              # stop the build (nothing published) when the output filesystem has less free
   isolate: true                  # RLDS assembly and verify loaders in their own processes (TFDS/TF/torch leave with them)

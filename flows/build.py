@@ -64,10 +64,9 @@ def build_dataset(
         done = {r["file"]: r for r in (from_cache(rec, ctx) for rec in records) if r is not None}
         todo = [r["file"] for r in records if r["file"] not in done]
         runner = ctx.cfg.runner
-        per_task = runner.batch_size(len(todo))
-        batches = batches_of(todo, per_task)
-        log.info("%d raw episodes, %d from cache; %d to %s, %d per task", len(records), len(done), len(todo),
-                 runner.kind, per_task)  # fmt: skip
+        batches = batches_of(todo, runner.batch_sizes(len(todo)))
+        log.info("%d raw episodes, %d from cache; %d to %s in %d task runs", len(records), len(done), len(todo),
+                 runner.kind, len(batches))  # fmt: skip
         if batches:
             fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
             ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)

@@ -7,6 +7,7 @@ stages' (the exports, the dataset card and its plots), which only the build's ow
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import traceback
@@ -82,9 +83,12 @@ def episodes_task(recs: list[Record], ctx: BuildContext) -> list[Record]:
     return [run_episode(r, ctx) for r in recs]
 
 
-def batches_of(items: list[Any], size: int) -> list[list[Any]]:
-    """``items`` in consecutive batches of ``size`` (the last may be shorter)."""
-    return [items[i : i + size] for i in range(0, len(items), size)]
+def batches_of(items: list[Any], sizes: list[int]) -> list[list[Any]]:
+    """``items`` in consecutive batches of ``sizes`` (which add up to ``len(items)``)."""
+    if sum(sizes) != len(items):
+        raise ValueError(f"batch sizes add up to {sum(sizes)}, not the {len(items)} items")
+    starts = [0, *itertools.accumulate(sizes)]
+    return [items[a:b] for a, b in itertools.pairwise(starts)]
 
 
 def _settle(future: PrefectFuture, batch: list[Record]) -> list[Record]:

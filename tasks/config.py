@@ -195,15 +195,29 @@ class RunnerConfig(_Strict):
     max_workers: int = Field(2, ge=1, description="task runs at once (threads or processes); also export workers")
     episodes_per_task: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
         "auto",
-        description="episodes one task run carries through every per-episode stage; auto: about four task "
-        "runs per worker (each task run costs Prefect 5-100 ms, Dask ~0.1 s; four per worker balance the load)",
+        description="episodes one task run carries through every per-episode stage; auto: shrinking batches, "
+        "each half the remaining episodes' share per worker (each task run costs Prefect 5-100 ms, Dask ~0.1 s; "
+        "the large first ones keep that small, the small last ones leave no worker idle at the end)",
     )
 
-    def batch_size(self, episodes: int) -> int:
-        """Episodes per task run for a build of ``episodes``."""
-        if self.episodes_per_task == "auto":
-            return max(1, math.ceil(episodes / (4 * self.max_workers)))
-        return self.episodes_per_task
+    def batch_sizes(self, episodes: int) -> list[int]:
+        """Episodes of each task run, in the order they are handed out, for a build of ``episodes``.
+
+        ``auto``: guided self-scheduling. Each batch is half of the remaining episodes' share per
+        worker, so the first are large (few task runs) and the last single episodes: a worker
+        that finishes early takes the next small batch instead of waiting for a large one to end
+        (100 episodes on 2 workers: 25, 19, 14, 11, 8, 6, ... 1 in 14 task runs).
+        """
+        sizes: list[int] = []
+        left = episodes
+        while left > 0:
+            if self.episodes_per_task == "auto":
+                n = max(1, math.ceil(left / (2 * self.max_workers)))
+            else:
+                n = min(self.episodes_per_task, left)
+            sizes.append(n)
+            left -= n
+        return sizes
     min_free_mb: int = Field(
         1024,
         ge=0,

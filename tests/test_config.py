@@ -56,3 +56,22 @@ def test_slice_is_what_the_stage_reads():
     cfg = load_pipeline_config(DEFAULT_PIPELINE)
     s = cfg.slice("alignment", "export.gzip_level")
     assert s == {"alignment": {"control_hz": 10, "max_staleness_periods": 4.0}, "export.gzip_level": 4}
+
+
+def test_auto_batches_shrink_so_no_worker_waits_at_the_end():
+    """Guided self-scheduling: each task run half the remaining episodes' share per worker, large first, single
+    episodes last; a fixed ``episodes_per_task`` cuts equal batches; the batches cover every episode in order."""
+    from flows.fanout import batches_of
+    from tasks.config import RunnerConfig
+
+    auto = RunnerConfig(max_workers=2)
+    assert auto.batch_sizes(100) == [25, 19, 14, 11, 8, 6, 5, 3, 3, 2, 1, 1, 1, 1]
+    assert auto.batch_sizes(16) == [4, 3, 3, 2, 1, 1, 1, 1]
+    assert (auto.batch_sizes(2), auto.batch_sizes(1), auto.batch_sizes(0)) == ([1, 1], [1], [])
+    assert RunnerConfig(max_workers=8).batch_sizes(100)[:3] == [7, 6, 6] and sum(auto.batch_sizes(1000)) == 1000
+    assert RunnerConfig(max_workers=2, episodes_per_task=3).batch_sizes(10) == [3, 3, 3, 1]
+    items = [f"e{i}" for i in range(16)]
+    batches = batches_of(items, auto.batch_sizes(16))
+    assert [len(b) for b in batches] == [4, 3, 3, 2, 1, 1, 1, 1] and sum(batches, []) == items
+    with pytest.raises(ValueError, match="add up to 15, not the 16 items"):
+        batches_of(items, [4, 3, 3, 2, 1, 1, 1])
