@@ -512,7 +512,7 @@ def verify_export(
             share of the cores (:func:`_side_by_side`; peak memory together ~1.3 GB: ~0.9 GB for
             tensorflow's, ~0.4 GB for torch's); 1 runs them one after the other, each in a process
             of its own, the RLDS one started (tensorflow imported, the dataset opened) while the
-            HDF5 one reads (:func:`_staggered`; ~0.4 GB less at the peak, ~25% slower on 2 cores);
+            HDF5 one reads (:func:`_staggered`; ~0.4 GB less at the peak, ~15% slower on 2 cores);
             0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
             every step's vectors, mask and language are checked either way.

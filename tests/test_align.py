@@ -76,7 +76,7 @@ def col(*values: float) -> np.ndarray:
 
 def test_stage_version_is_pinned():
     """Changing the version is a deliberate act: it invalidates every cached alignment."""
-    assert STAGE_VERSION == 2
+    assert STAGE_VERSION == 3
 
 
 def test_control_grid_10_vs_20_hz():
