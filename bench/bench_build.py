@@ -102,7 +102,7 @@ class _Sampler:
         """Note a descendant's CPU seconds; a process already running at the start counts from there.
 
         Its role is looked up again every 20 sightings (a verify loader's process maps tensorflow or
-        torch only once it imported them).
+        torch only once it imported them); a look-up that fails keeps the role seen before.
         """
         now = _cpu_s(proc)
         entry = self._cpu.get(proc.pid)
@@ -110,7 +110,8 @@ class _Sampler:
             entry = self._cpu[proc.pid] = ["?", now if not self._started else 0.0, now, 0]
         entry[2] = now
         if entry[3] % 20 == 0:
-            entry[0] = _role(proc)
+            role = _role(proc)  # "?" when its maps cannot be read (it is exiting): the role seen before stands
+            entry[0] = entry[0] if role == "?" else role
         entry[3] += 1
 
     def cpu(self) -> dict[str, float]:
