@@ -420,6 +420,11 @@ def limit_threads(loader: str, threads: int) -> None:
         torch.set_num_threads(threads)
 
 
+def _thread_share(loaders: int) -> int:
+    """Threads each of ``loaders`` verify loaders computes on: its share of this process's cores (at least 1)."""
+    return max(1, len(os.sched_getaffinity(0)) // loaders)
+
+
 def _cap_malloc_arenas(arenas: int) -> None:
     """``mallopt(M_ARENA_MAX, arenas)`` where the C library is glibc (elsewhere nothing happens)."""
     import ctypes
@@ -446,7 +451,7 @@ def _side_by_side(
     """
     from tasks.parallel import Spawned, results_as_sent
 
-    threads = max(1, len(os.sched_getaffinity(0)) // len(jobs))
+    threads = _thread_share(len(jobs))
     running = [Spawned(fn, job, *args, initializer=initializer, initargs=(job[0], threads)) for job in jobs]
     try:
         return results_as_sent(running)
@@ -475,7 +480,7 @@ def _staggered(
 
     gate = multiprocessing.get_context("spawn").Event()
     hdf5_job, rlds_job = (next(j for j in jobs if j[0] == name) for name in ("hdf5", "rlds"))
-    threads = max(1, len(os.sched_getaffinity(0)) // len(jobs))  # each its share, as side by side
+    threads = _thread_share(len(jobs))  # each its share, as side by side
     hdf5 = Spawned(fn, hdf5_job, *args, initializer=initializer, initargs=("hdf5", threads))
     rlds = Spawned(fn, rlds_job, *args, initializer=_staggered_rlds_setup, initargs=(gate, threads, initializer))
     try:
