@@ -16,7 +16,8 @@ Prints, from one run:
 The resized floors run before the builds and again after them, and count as the mean of the two: the
 machine's speed drifts by 15-25% within minutes, and both runs are printed.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
-within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix.
+within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix, on
+the one local Prefect server `databuild build` starts (:func:`flows.prefect_env.local_api`).
 
 Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--image-size 96] [--pipeline PATH]
 (``--pipeline``: another pipeline.yaml for the builds, e.g. to measure a setting; the floor is the same.)
@@ -146,15 +147,18 @@ def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
     from flows.prefect_env import configure
 
     configure(prefect_home=out.parent / f"prefect-{out.name}")
-    from prefect.testing.utilities import prefect_test_harness
-
     from flows.build import run_build
+    from flows.prefect_env import local_api
 
-    with prefect_test_harness(server_startup_timeout=120), _Sampler() as mem:
-        t0 = time.perf_counter()
-        rep = run_build(raw, calib, out, config)
-        wall = time.perf_counter() - t0
-    result = {"wall": wall, "stages": rep["stages"], "summary": rep["summary"], "timing": rep["timing"], **mem.peak}
+    t_api = time.perf_counter()
+    with local_api():  # the server `databuild build` runs on (run_build's own local_api finds it), outside the clock
+        api_s = time.perf_counter() - t_api
+        with _Sampler() as mem:
+            t0 = time.perf_counter()
+            rep = run_build(raw, calib, out, config)
+            wall = time.perf_counter() - t0
+    result = {"wall": wall, "api_s": api_s, "stages": rep["stages"], "summary": rep["summary"], "timing": rep["timing"]}
+    result |= mem.peak
     print(json.dumps(result))
 
 
@@ -282,6 +286,7 @@ def main() -> None:
           f"built with {config})")  # fmt: skip
     print(f"cold build           {big['wall']:8.1f} s  {args.episodes / big['wall']:6.2f} episodes/s  "
           f"{raw_mb / big['wall']:6.2f} MB/s raw  ({big['summary']})")  # fmt: skip
+    print(f"  Prefect server     {big['api_s']:8.1f} s  (its start, outside the build's time)")
     print(f"  per-episode fan-out {big['timing']['episodes_s']:7.1f} s  (every per-episode stage, on the task runner)")
     for name in ("ingest", "align", "export_hdf5", "export_rlds", "verify"):
         s = stages.get(name, {}).get("seconds", 0.0)

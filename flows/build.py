@@ -13,6 +13,7 @@ from prefect.utilities.annotations import quote
 from flows import dataset_stages, episode_stages
 from flows.context import BuildContext, load_context
 from flows.fanout import NO_CACHE_OPTS, batches_of, discover, episodes_flow, from_cache, task_runner
+from flows.prefect_env import local_api
 from flows.presentation import card_summary
 from flows.progress import publish_outcomes
 from flows.publish import clean_leftovers
@@ -101,7 +102,10 @@ def run_build(
     progress_bars: bool = False,
     lock_wait_s: float = 0.0,
 ) -> Record:
-    """Run the flow (the per-episode fan-out on the task runner the config asks for)."""
-    return build_dataset(
-        str(raw_root), str(calib_root), str(out_root), str(config_path), dataset, version, progress_bars, lock_wait_s
-    )
+    """Run the flow (the per-episode fan-out on the task runner the config asks for), on one Prefect API.
+
+    The configured server's, or one local server for the whole build and its workers (:func:`local_api`).
+    """
+    with local_api():
+        roots = (str(raw_root), str(calib_root), str(out_root), str(config_path))
+        return build_dataset(*roots, dataset, version, progress_bars, lock_wait_s)

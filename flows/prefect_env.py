@@ -1,8 +1,10 @@
-"""Keep Prefect local, offline and quiet. Call ``configure`` before ``import prefect``."""
+"""Keep Prefect local, offline and quiet: ``configure`` before ``import prefect``; ``local_api`` around a build."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 QUIET_OFFLINE = {
@@ -27,3 +29,31 @@ def configure(prefect_home: Path | None = None) -> None:
         Path(os.environ["PREFECT_HOME"]).mkdir(parents=True, exist_ok=True)  # Prefect makes one level only
     for k, v in QUIET_OFFLINE.items():
         os.environ.setdefault(k, v)
+
+
+@contextmanager
+def local_api() -> Iterator[str]:
+    """The Prefect API for one build: the configured server's, or one local server started here for all of it.
+
+    Without ``PREFECT_API_URL``, Prefect starts an ephemeral server for the process that first needs
+    one, and a ProcessPoolTaskRunner's worker, not told its URL, starts its own (measured: a 100-episode
+    `databuild build` on 2 workers ran three servers, ~4 CPU seconds and ~250 MB each, the workers'
+    task runs on servers of their own). Here the one server is the process-wide default instance (the
+    one Prefect's client would start) and its URL is a set setting, which the task runners hand to
+    their workers (the process pool's environment, Dask's serialized context). Stopped on the way out.
+    """
+    from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings
+
+    configured = PREFECT_API_URL.value()
+    if configured:
+        yield configured
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    server.start(timeout=PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+    try:
+        with temporary_settings({PREFECT_API_URL: server.api_url}):
+            yield server.api_url
+    finally:
+        server.stop()

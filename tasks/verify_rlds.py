@@ -155,7 +155,21 @@ def episode_pipeline(
                 out[f"{cam}@{h}x{w}"] = decoded if (h, w) == (H, W) else resize_uint8(decoded, h, w)
         return out
 
-    return episodes.map(one).prefetch(2)
+    return without_autotune(episodes.map(one).prefetch(2))
+
+
+def without_autotune(ds: tf.data.Dataset) -> tf.data.Dataset:
+    """``ds`` with tf.data's autotuning off: an iterator's end no longer waits out the tuner's sleep.
+
+    The tuner's thread sleeps between passes, its period doubling as the iterator lives, and deleting
+    the iterator waits for that sleep to end: 0.4-0.7 s per split reading 100 exported episodes
+    alone, 2.5-3.5 s once in a cold build (the CPU idle meanwhile; measured with strace and a CPU
+    timeline). Reading one episode at a time in order leaves nothing to tune: the same reads took
+    the same time without it (4.5-4.7 s for the train split).
+    """
+    options = tf.data.Options()
+    options.autotune.enabled = False
+    return ds.with_options(options)
 
 
 def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> list[str]:
@@ -169,7 +183,7 @@ def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> 
     read = tfds.ReadConfig(interleave_cycle_length=1)
     ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read)
     ids = ds.take(take).map(lambda ep: ep["episode_metadata"]["episode_id"])
-    return [text(e) for e in ids.as_numpy_iterator()]
+    return [text(e) for e in without_autotune(ids).as_numpy_iterator()]
 
 
 def target_batch(t: Target, plan: Plan, ep: dict[str, Any], has_language: bool) -> dict[str, Any]:
@@ -334,6 +348,7 @@ def verify_rlds(
         policies = {t.name: NumpyPolicy(t) for t, _, _ in active}
         names = [t.name for t, _, _ in active]
         reuse = {e: s for e, s in (known or {}).items() if all(n in s for n in names)}
+
         def check(ep: dict[str, Any]) -> None:
             eid = text(ep["episode_id"])
             for t, plan, tally in active:

@@ -303,6 +303,19 @@ def test_max_episodes(export, rlds_dir, targets):
     assert one["episodes"] == 1 and one["steps"] in {5, 6, 3} and one["splits"] == {"train": 1}
 
 
+def test_rlds_pipelines_read_without_autotune(rlds_dir):
+    """An iterator of an autotuned pipeline waits out the tuner's sleep when deleted (seconds in a build)."""
+    import tensorflow_datasets as tfds
+
+    from tasks.verify_rlds import episode_ids, episode_pipeline
+
+    builder = tfds.builder_from_directory(str(rlds_dir))
+    pipeline = episode_pipeline(builder, "train", [("rgb_primary", 32, 32)], take=2)
+    assert pipeline.options().autotune.enabled is False
+    assert len(list(pipeline.as_numpy_iterator())) == 2
+    assert len(episode_ids(builder, "train", take=3)) == 3
+
+
 def test_dataloader_workers_open_their_own_files(export, targets):
     res = verify_hdf5(export, targets, num_workers=2, batch_size=4)
     assert res["passed"]
