@@ -33,14 +33,15 @@ def configure(prefect_home: Path | None = None) -> None:
 
 @contextmanager
 def local_api() -> Iterator[str]:
-    """The Prefect API for one build: the configured server's, or one local server started here for all of it.
+    """The Prefect API for one build: the configured server's, or one local server for all of it.
 
     Without ``PREFECT_API_URL``, Prefect starts an ephemeral server for the process that first needs
-    one, and a ProcessPoolTaskRunner's worker, not told its URL, starts its own (measured: a 100-episode
-    `databuild build` on 2 workers ran three servers, ~4 CPU seconds and ~250 MB each, the workers'
-    task runs on servers of their own). Here the one server is the process-wide default instance (the
-    one Prefect's client would start) and its URL is a set setting, which the task runners hand to
-    their workers (the process pool's environment, Dask's serialized context). Stopped on the way out.
+    one, and a ProcessPoolTaskRunner's worker, not told its URL, starts one of its own (measured: a
+    100-episode `databuild build` on 2 workers ran three servers at once, the workers' ~215 MB and
+    ~5 CPU seconds each; the build peaked at 2159 MB against 1650 MB with one). Here the server is
+    Prefect's process-wide default instance (the one its client would start) and its URL a set
+    setting, which the task runners hand to their workers (the process pool's environment, Dask's
+    serialized context). It stays up for the process's later builds and stops at exit, as Prefect's own.
     """
     from prefect.settings import PREFECT_API_URL, PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS, temporary_settings
 
@@ -50,10 +51,7 @@ def local_api() -> Iterator[str]:
         return
     from prefect.server.api.server import SubprocessASGIServer
 
-    server = SubprocessASGIServer()
+    server = SubprocessASGIServer()  # the default instance: started once per process (its stop is registered atexit)
     server.start(timeout=PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
-    try:
-        with temporary_settings({PREFECT_API_URL: server.api_url}):
-            yield server.api_url
-    finally:
-        server.stop()
+    with temporary_settings({PREFECT_API_URL: server.api_url}):
+        yield server.api_url

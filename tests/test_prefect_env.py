@@ -35,12 +35,11 @@ _SCRIPT = textwrap.dedent(
         return [f.result() for f in where.map(range(2))]
 
     def main():
-        if sys.argv[2] == "local_api":
-            with local_api() as url:
-                seen = fan_out()
-        else:
-            url, seen = None, fan_out()
-        print(json.dumps({"url": url, "pid": os.getpid(), "seen": seen}))
+        with local_api() as url:
+            seen = fan_out()
+        with local_api() as again:  # a second build of the process: the same server, not a new one
+            pass
+        print(json.dumps({"url": url, "again": again, "pid": os.getpid(), "seen": seen}))
 
     if __name__ == "__main__":
         main()
@@ -48,13 +47,13 @@ _SCRIPT = textwrap.dedent(
 )
 
 
-def _run(tmp_path: Path, mode: str) -> dict:
+def _run(tmp_path: Path) -> dict:
     script = tmp_path / "fan_out.py"
     script.write_text(_SCRIPT)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["PYTHONPATH"] = str(ROOT)
     run = subprocess.run(
-        [sys.executable, str(script), str(tmp_path / "home"), mode],
+        [sys.executable, str(script), str(tmp_path / "home")],
         cwd=ROOT, capture_output=True, text=True, timeout=300, env=env,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
@@ -62,8 +61,9 @@ def _run(tmp_path: Path, mode: str) -> dict:
 
 
 def test_process_pool_workers_use_the_builds_one_server(tmp_path: Path):
-    out = _run(tmp_path, "local_api")  # "ephemeral" (Prefect's own mode): each worker sees None, starts its own
+    out = _run(tmp_path)  # without local_api (Prefect's own ephemeral mode) each worker sees None, starts its own
     assert out["url"].startswith("http://127.0.0.1:") and out["url"].endswith("/api")
+    assert out["again"] == out["url"]
     assert [s["api"] for s in out["seen"]] == [out["url"], out["url"]]
     assert out["pid"] not in {s["pid"] for s in out["seen"]}  # they ran in the pool's processes
 
