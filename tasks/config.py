@@ -140,8 +140,11 @@ class ExportConfig(_Strict):
     dataset: str = Field("databuild_demo", pattern=r"^[a-z][a-z0-9_]{0,63}$", description="dataset name")
     version: str = Field("0.1.0", pattern=r"^\d+\.\d+\.\d+$", description="export version (semver)")
     gzip_level: int = Field(
-        4, ge=0, le=9, description="HDF5 gzip level of exported arrays; also the RLDS depth tensors' zlib level (the "
-        "same deflated bytes)"
+        4,
+        ge=0,
+        le=9,
+        description="HDF5 gzip level of exported arrays; also the RLDS depth tensors' zlib level (the "
+        "same deflated bytes)",
     )
     split_fractions: tuple[float, float, float] = Field((0.8, 0.1, 0.1), description="train/val/test fractions")
     grouping_keys: tuple[str, ...] = Field(
@@ -164,8 +167,9 @@ class ExportConfig(_Strict):
     )
     verify_max_episodes: int = Field(100, ge=1, description="episodes each dataloader check reads per export")
     verify_side_by_side: bool = Field(
-        False, description="run the tf.data and torch checks at once, each on its share of the cores (~15% faster on 2 "
-        "cores; the peak ~0.35 GB higher, both loaders' memory together)"
+        False,
+        description="run the tf.data and torch checks at once, each on its share of the cores (~15% faster on 2 "
+        "cores; the peak ~0.35 GB higher, both loaders' memory together)",
     )
     verify_frame_stride: int = Field(
         4, ge=1, description="verify decodes the frames of every k-th step and the last (1: every step)"
@@ -199,6 +203,18 @@ class RunnerConfig(_Strict):
         "each half the remaining episodes' share per worker (each task run costs Prefect 5-100 ms, Dask ~0.1 s; "
         "the large first ones keep that small, the small last ones leave no worker idle at the end)",
     )
+    min_free_mb: int = Field(
+        1024,
+        ge=0,
+        description="a stage run refuses to start (the build stops, nothing published) when the output root's "
+        "filesystem has less free space than this; HDF5 can crash on a write that meets a full disk",
+    )
+    isolate: bool = Field(
+        True,
+        description="the RLDS assembly and the verify loaders in processes of their own, so tensorflow_datasets, "
+        "tensorflow and torch never load into the build process; false runs them in it (one interpreter serving "
+        "many small builds)",
+    )
 
     def batch_sizes(self, episodes: int) -> list[int]:
         """Episodes of each task run, in the order they are handed out, for a build of ``episodes``.
@@ -218,18 +234,6 @@ class RunnerConfig(_Strict):
             sizes.append(n)
             left -= n
         return sizes
-    min_free_mb: int = Field(
-        1024,
-        ge=0,
-        description="a stage run refuses to start (the build stops, nothing published) when the output root's "
-        "filesystem has less free space than this; HDF5 can crash on a write that meets a full disk",
-    )
-    isolate: bool = Field(
-        True,
-        description="the RLDS assembly and the verify loaders in processes of their own, so tensorflow_datasets, "
-        "tensorflow and torch never load into the build process; false runs them in it (one interpreter serving "
-        "many small builds)",
-    )
 
 
 class PipelineConfig(_Strict):

@@ -37,8 +37,19 @@ def compress(data: bytes, level: int) -> bytes:
 
 
 def decompress(stream: bytes, size: int) -> bytes:
-    """The ``size`` bytes a zlib stream holds (libdeflate; raises ``deflate.DeflateError`` if it holds other)."""
-    return bytes(libdeflate.zlib_decompress(stream, int(size)))
+    """The ``size`` bytes a zlib stream holds (libdeflate).
+
+    Raises:
+        ValueError: the stream is not a whole zlib stream, or holds more or fewer than ``size``
+            bytes (libdeflate refuses more and returns fewer: both are refused here).
+    """
+    try:
+        data = bytes(libdeflate.zlib_decompress(stream, int(size)))
+    except libdeflate.DeflateError as exc:
+        raise ValueError(f"not a zlib stream of {size} bytes ({exc})") from None
+    if len(data) != size:
+        raise ValueError(f"a zlib stream of {len(data)} bytes, not {size}")
+    return data
 
 
 class Deflated:

@@ -184,9 +184,11 @@ def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) ->
         mask, chunk = get_chunk(src, t)
         if mask:
             raise ValueError(f"{src.file.filename}: {src.name} chunk {t} is stored unfiltered; rebuild the episode")
-        data = decompress(chunk, frames[t].nbytes)
-        if len(data) != frames[t].nbytes:
-            raise ValueError(f"{src.file.filename}: {src.name} chunk {t} holds {len(data)} bytes, not one frame's")
+        try:
+            data = decompress(chunk, frames[t].nbytes)
+        except ValueError as exc:
+            where = f"{src.file.filename}: {src.name} chunk {t}"
+            raise ValueError(f"{where} is not one frame: {exc}; rebuild the episode") from None
         frames[t] = np.frombuffer(data, src.dtype).reshape(src.shape[1:])
         if keep is not None:
             keep.keep(data, chunk)

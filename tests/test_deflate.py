@@ -67,8 +67,12 @@ def test_streams_are_libdeflates_and_any_zlib_reads_them():
         stream = compress(data, level)
         assert stream == bytes(deflate.zlib_compress(data, level)) and stream != zlib.compress(data, level)
         assert zlib.decompress(stream) == data and decompress(zlib.compress(data, level), len(data)) == data
-    with pytest.raises(deflate.DeflateError):
-        decompress(compress(data, 4)[:-8], len(data))
+    with pytest.raises(ValueError, match=rf"^not a zlib stream of {len(data)} bytes"):
+        decompress(compress(data, 4)[:-8], len(data))  # cut short
+    with pytest.raises(ValueError, match=rf"^not a zlib stream of {len(data) - 1} bytes"):
+        decompress(compress(data, 4), len(data) - 1)  # holds more (libdeflate refuses)
+    with pytest.raises(ValueError, match=rf"^a zlib stream of {len(data)} bytes, not {len(data) + 1}$"):
+        decompress(compress(data, 4), len(data) + 1)  # holds fewer (libdeflate returns them)
 
 
 def test_two_threads_write_chunks_without_crashing(tmp_path):

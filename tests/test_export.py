@@ -398,3 +398,21 @@ def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: 
         assert [keep.compress(f.tobytes()) for f in frames["depth_primary"]] == (
             stored["depth_primary"] if copied else [real(f.tobytes(), level) for f in frames["depth_primary"]]
         )
+
+
+@pytest.mark.parametrize("bad", ["cut short", "two frames"])
+def test_a_chunk_that_is_not_one_frame_is_refused_naming_file_and_chunk(tmp_path: Path, bad: str):
+    """The export copies a processed stack's chunks as they are; each must inflate to exactly one frame."""
+    from tasks.deflate import create_frames, put_chunk, write_frames
+    from tasks.export_hdf5 import _copy_frames
+
+    frames = np.arange(3 * 4 * 4 * 3, dtype=np.uint8).reshape(3, 4, 4, 3)
+    path = tmp_path / "processed.h5"
+    with h5py.File(path, "w") as f:
+        src = create_frames(f, "rgb", frames.shape, frames.dtype, 4)
+        write_frames(src, frames, 4)
+        wrong = compress(frames[1].tobytes(), 4)[:-6] if bad == "cut short" else compress(frames[:2].tobytes(), 4)
+        put_chunk(src, 1, wrong)
+        dst = create_frames(f, "out", frames.shape, frames.dtype, 4)
+        with pytest.raises(ValueError, match=rf"^{path}: /rgb chunk 1 is not one frame: .*; rebuild the episode$"):
+            _copy_frames(src, dst, None)
