@@ -127,7 +127,7 @@ def print_summary(report: dict[str, Any], out_root: Path, total_seconds: float |
 
 def _build(args: argparse.Namespace) -> int:
     from flows.context import BuildError, load_context
-    from flows.prefect_env import configure
+    from flows.prefect_env import configure, start_server
     from tasks.build_lock import BuildLock, BuildLockedError
     from tasks.config import ConfigError
 
@@ -140,6 +140,7 @@ def _build(args: argparse.Namespace) -> int:
     except BuildLockedError as exc:
         return _fail(str(exc))
     configure(prefect_home=ctx.out_root / "cache" / "prefect")
+    start_server()  # the server starts on the other core while the build's modules import (run_build waits for it)
     from flows.build import run_build
     from flows.dataset_stages import VerifyError
     from flows.publish import VersionError
