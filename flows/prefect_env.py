@@ -184,6 +184,7 @@ class LocalServer:
                 self.launch()  # its port was taken between our check and its bind
                 continue
             if code is not None:
+                self.stop()  # its URL withdrawn
                 raise RuntimeError(
                     f"the local Prefect server exited with status {code} before it answered (its output is above); "
                     "set PREFECT_API_URL to use a running server instead"

@@ -167,6 +167,7 @@ def test_a_server_that_exits_is_an_error_naming_its_status_and_the_way_round(pub
     server.launch()
     with pytest.raises(RuntimeError, match=r"exited with status 5 .*set PREFECT_API_URL"):
         server.wait_ready(30)
+    assert published == [server.url, None]  # its URL is no longer this process's API
 
 
 def test_a_server_that_never_answers_times_out_naming_the_setting_and_is_stopped(published: list):
@@ -176,6 +177,7 @@ def test_a_server_that_never_answers_times_out_naming_the_setting_and_is_stopped
     with pytest.raises(RuntimeError, match=r"did not answer .* within 1 s: raise PREFECT_SERVER_EPHEMERAL_STARTUP"):
         server.wait_ready(1)
     assert process.poll() is not None and server.process is None
+    assert published == [server.url, None]
 
 
 def test_a_configured_server_is_used_as_it_is():
