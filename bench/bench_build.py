@@ -8,8 +8,9 @@ Prints, from one run:
 - the **encode floor**: read every exported camera frame (one per control step) from raw once, PNG-encode
   each RGB frame once and write RGB and float32 depth once with HDF5 gzip level 4, on both cores (also
   with the resize to the export size, which both exports need, as a second figure), with OpenCV's PNG
-  and h5py's gzip filter; and the resized floor again with the export's own codecs (zlib's RLE
-  strategy for the PNGs, libdeflate for the gzip chunks), the least work for the exports as built;
+  and h5py's gzip filter (writing and reading raw); and the resized floor again with the export's own
+  codecs (zlib's RLE strategy for the PNGs, libdeflate for the gzip chunks written and read), the
+  least work for the exports as built;
 - the build's peak resident memory (this process and its worker processes) at 10 and 100 episodes.
 - the CPU seconds (user + system) the build and the floor use, by process role: their ratio is what
   the build's wall time could reach against the floor's with both cores busy throughout.
@@ -169,22 +170,28 @@ def _exported(stream: Any, control_hz: int) -> np.ndarray:
     return stream.data[np.searchsorted(ts, steps, side="right") - 1]
 
 
+def _h5py_read(ds: h5py.Dataset) -> Any:
+    """The stock floor's raw reads: h5py's own deflate filter (zlib)."""
+    return ds[()]
+
+
 def _floor_episode(args: tuple[str, str, bool, str]) -> tuple[int, float]:
     """Encode-floor work of one raw episode; returns bytes written and the CPU seconds it took.
 
     ``codecs``: ``stock`` (OpenCV's PNG at level 3 with zlib's default strategy, h5py's gzip filter at
-    level 4: the floor as this benchmark has measured it since it was written) or ``build`` (the
-    export's own: :func:`tasks.rlds.episode.encode_png`, and each frame one chunk made by
-    :func:`tasks.deflate.write_frames`, libdeflate, at level 4).
+    level 4, and h5py's filter reading the raw file: the floor as this benchmark has measured it since
+    it was written) or ``build`` (the export's own: :func:`tasks.rlds.episode.encode_png`, and each
+    frame one chunk made by :func:`tasks.deflate.write_frames`, libdeflate, at level 4; the raw file
+    read as ingest reads it, its gzip chunks inflated by libdeflate, :func:`tasks.deflate.read_array`).
     """
     t0 = time.process_time()
     import cv2
 
+    from tasks import raw_format
     from tasks.config import load_pipeline_config
-    from tasks.deflate import create_frames, write_frames
+    from tasks.deflate import create_frames, read_array, write_frames
     from tasks.modality_spec import load_modality_spec
     from tasks.paths import CONF_ROOT, DEFAULT_PIPELINE
-    from tasks.raw_format import read_raw_episode
     from tasks.resize import resize_frames
     from tasks.rlds.episode import encode_png
     from tasks.vocab import ModalityKind
@@ -192,7 +199,8 @@ def _floor_episode(args: tuple[str, str, bool, str]) -> tuple[int, float]:
     raw, out, resize, codecs = Path(args[0]), Path(args[1]), args[2], args[3]
     spec = load_modality_spec(CONF_ROOT / "modalities.yaml")
     control_hz = load_pipeline_config(DEFAULT_PIPELINE).alignment.control_hz
-    ep = read_raw_episode(raw)
+    raw_format.read_array = read_array if codecs == "build" else _h5py_read
+    ep = raw_format.read_raw_episode(raw)
     with h5py.File(out, "w") as f:
         for m in spec.modalities:
             if m.kind == ModalityKind.VECTOR or m.name not in ep.observations:

@@ -118,3 +118,53 @@ def get_chunk(ds: h5py.Dataset, t: int) -> tuple[int, bytes]:
     with phil:
         mask, chunk = ds.id.read_direct_chunk((t, *(0,) * (ds.ndim - 1)))
     return int(mask), bytes(chunk)
+
+
+def read_array(ds: h5py.Dataset) -> np.ndarray:
+    """``ds[()]``, the chunks of a gzip-only chunked numeric dataset inflated by libdeflate.
+
+    The same array as ``ds[()]`` (a zlib stream inflates to one sequence of bytes), 2.3-2.5x
+    faster on camera streams (h5py's deflate filter is zlib's: 300-330 against 131 ms for a
+    simulated 256 px episode's RGB, ``bench/bench_build.py --image-size 256``). Any other
+    dataset, and one with a chunk libdeflate cannot inflate to its size, is read by h5py, so a
+    damaged file fails as h5py fails on it.
+    """
+    fast = _inflated(ds)
+    return ds[()] if fast is None else fast
+
+
+def _gzip_only(ds: h5py.Dataset) -> bool:
+    if ds.chunks is None or ds.dtype.kind not in "biuf" or ds.size == 0:
+        return False
+    with phil:
+        plist = ds.id.get_create_plist()
+        return plist.get_nfilters() == 1 and plist.get_filter(0)[0] == h5py.h5z.FILTER_DEFLATE
+
+
+def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
+    """The dataset read chunk by chunk (None when it is not gzip-only or a chunk does not inflate)."""
+    if not _gzip_only(ds):
+        return None
+    chunk, shape = tuple(ds.chunks), tuple(ds.shape)
+    size = int(np.prod(chunk)) * ds.dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
+    with phil:
+        n = ds.id.get_num_chunks()
+    grid = int(np.prod([-(-s // c) for s, c in zip(shape, chunk, strict=True)]))
+    out = np.empty(shape, ds.dtype) if n == grid else np.full(shape, ds.fillvalue, ds.dtype)
+    for i in range(n):
+        with phil:
+            offset = ds.id.get_chunk_info(i).chunk_offset
+            mask, stored = ds.id.read_direct_chunk(offset)
+        if mask & 1:  # the (optional) deflate filter was skipped: stored as it is
+            data = bytes(stored)
+        else:
+            try:
+                data = decompress(stored, size)
+            except ValueError:
+                return None
+        if len(data) != size:
+            return None
+        block = np.frombuffer(data, ds.dtype).reshape(chunk)
+        where = tuple(slice(o, min(o + c, s)) for o, c, s in zip(offset, chunk, shape, strict=True))
+        out[where] = block[tuple(slice(0, w.stop - w.start) for w in where)]
+    return out

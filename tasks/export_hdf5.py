@@ -20,7 +20,7 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import Deflated, create_frames, decompress, get_chunk, put_chunk, write_frames
+from tasks.deflate import Deflated, create_frames, decompress, get_chunk, put_chunk, read_array, write_frames
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
@@ -126,7 +126,7 @@ def write_export_episode(
                 data = _copy_frames(src[key], ds, deflated if m.kind == ModalityKind.DEPTH else None)
             else:
                 if present:
-                    data = resize_frames(src[key][()], m.export_size, depth=m.kind == ModalityKind.DEPTH)
+                    data = resize_frames(read_array(src[key]), m.export_size, depth=m.kind == ModalityKind.DEPTH)
                 else:
                     data = np.zeros(shape, dtype)
                 data = data.astype(dtype, copy=False)

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 
 from tasks.atomic import atomic_path
-from tasks.deflate import create_frames, write_frames
+from tasks.deflate import create_frames, read_array, write_frames
 from tasks.episode import AlignedEpisode, AlignedStream, NativeStream
 from tasks.vocab import PROCESSED_FORMAT, StreamKind
 
@@ -158,7 +158,7 @@ def read_aligned(path: Path) -> tuple[AlignedEpisode, dict[str, dict[str, Any]]]
             a = _stream_attrs(g)
             attrs[name] = a
             s = AlignedStream(
-                data=g["data"][()],
+                data=read_array(g["data"]),  # frames: libdeflate
                 source_index=g["source_index"][()],
                 staleness_ns=g["staleness_ns"][()],
                 valid=g["valid"][()],

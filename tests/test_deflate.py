@@ -83,3 +83,100 @@ def test_two_threads_write_chunks_without_crashing(tmp_path):
         [sys.executable, "-c", _THREADS, str(tmp_path)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=300
     )
     assert (run.returncode, run.stdout.strip()) == (0, "ok"), run.stderr[-2000:]
+
+
+def _stacks() -> dict[str, tuple[np.ndarray, dict]]:
+    """Arrays and the h5py layouts rigs write them with: per-frame chunks, auto-chunking, edge chunks, ..."""
+    rng = np.random.default_rng(7)
+    rgb = rng.integers(0, 255, (23, 30, 41, 3), dtype=np.uint8)
+    depth = rng.integers(0, 9000, (23, 30, 41), dtype=np.uint16)
+    ft = rng.normal(size=(1001, 6))
+    ft[5, 2] = np.nan
+    return {
+        "per_frame": (rgb, {"chunks": (1, 30, 41, 3), "compression": "gzip", "compression_opts": 4}),
+        "auto_chunked": (rgb, {"chunks": True, "compression": "gzip"}),
+        "edge_chunks": (depth, {"chunks": (5, 16, 16), "compression": "gzip", "compression_opts": 1}),
+        "big_endian": (depth.astype(">u2"), {"chunks": (4, 30, 41), "compression": "gzip"}),
+        "float_nan": (ft, {"chunks": (100, 6), "compression": "gzip", "compression_opts": 9}),
+    }
+
+
+def test_read_array_inflates_gzip_chunks_with_libdeflate_to_h5pys_values(tmp_path, monkeypatch):
+    from tasks import deflate as mod
+
+    path = tmp_path / "s.h5"
+    with h5py.File(path, "w") as f:
+        for name, (data, layout) in _stacks().items():
+            f.create_dataset(name, data=data, **layout)
+    calls = []
+    real = mod.decompress
+    monkeypatch.setattr(mod, "decompress", lambda s, n: calls.append(n) or real(s, n))
+    with h5py.File(path, "r") as f:
+        for name, (data, _) in _stacks().items():
+            calls.clear()
+            got = mod.read_array(f[name])
+            assert got.dtype == f[name].dtype == data.dtype, name
+            np.testing.assert_array_equal(got, data)
+            np.testing.assert_array_equal(got, f[name][()])
+            assert len(calls) == f[name].id.get_num_chunks() > 0, name  # every chunk by libdeflate, none by h5py
+
+
+def test_read_array_fills_unwritten_chunks_and_takes_unfiltered_ones_as_stored(tmp_path):
+    from tasks.deflate import _inflated, read_array
+
+    frame = np.arange(12, dtype=np.int16).reshape(3, 4)
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        ds = f.create_dataset("x", shape=(4, 3, 4), dtype="<i2", chunks=(1, 3, 4), compression="gzip", fillvalue=-7)
+        ds[0] = frame
+        ds.id.write_direct_chunk((2, 0, 0), (frame + 100).tobytes(), filter_mask=1)  # deflate skipped
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        assert f["x"].id.get_num_chunks() == 2
+        expected = np.stack([frame, np.full((3, 4), -7), frame + 100, np.full((3, 4), -7)]).astype(np.int16)
+        np.testing.assert_array_equal(f["x"][()], expected)
+        assert _inflated(f["x"]) is not None
+        np.testing.assert_array_equal(read_array(f["x"]), expected)
+
+
+def test_read_array_leaves_other_layouts_and_damaged_chunks_to_h5py(tmp_path):
+    from tasks.deflate import _inflated, read_array
+
+    rgb = _stacks()["per_frame"][0]
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        f.create_dataset("plain", data=rgb)
+        f.create_dataset("shuffled", data=rgb, chunks=(1, 30, 41, 3), compression="gzip", shuffle=True)
+        f.create_dataset("lzf", data=rgb, chunks=(1, 30, 41, 3), compression="lzf")
+        f.create_dataset("text", data="hello")
+        bad = f.create_dataset("damaged", data=rgb, chunks=(1, 30, 41, 3), compression="gzip")
+        bad.id.write_direct_chunk((3, 0, 0, 0), b"\x78\x9c not a deflate stream")
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        for name in ("plain", "shuffled", "lzf"):
+            assert _inflated(f[name]) is None, name
+            np.testing.assert_array_equal(read_array(f[name]), rgb)
+        assert read_array(f["text"]) == f["text"][()]
+        assert _inflated(f["damaged"]) is None
+        with pytest.raises(OSError, match="filter returned failure|inflate"):
+            f["damaged"][()]
+        with pytest.raises(OSError, match="filter returned failure|inflate"):  # the error h5py gives, as before
+            read_array(f["damaged"])
+
+
+def test_reference_rig_episodes_read_the_same_through_libdeflate(reference_rig, monkeypatch):
+    """The independent rig's files (per-frame gzip chunks): every stream as h5py's own filter reads it."""
+    from tasks import raw_format
+
+    paths = sorted((reference_rig / "raw").rglob("*.h5"))
+    assert len(paths) == 2
+    fast = [raw_format.read_raw_episode(p) for p in paths]
+    monkeypatch.setattr(raw_format, "read_array", lambda ds: ds[()])
+    stock = [raw_format.read_raw_episode(p) for p in paths]
+    for a, b in zip(fast, stock, strict=True):
+        assert a.observations.keys() == b.observations.keys() and a.actions.keys() == b.actions.keys()
+        for name in a.observations:
+            x, y = a.observations[name], b.observations[name]
+            assert x.data.dtype == y.data.dtype and x.data.shape == y.data.shape, name
+            np.testing.assert_array_equal(x.data, y.data)
+            np.testing.assert_array_equal(x.timestamps_ns, y.timestamps_ns)
+    with h5py.File(paths[0], "r") as f:
+        from tasks.deflate import _inflated
+
+        assert _inflated(f["observations/rgb_primary/data"]) is not None  # the fast path, not h5py's

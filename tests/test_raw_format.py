@@ -43,6 +43,25 @@ def test_bgr_on_disk_is_rgb_in_memory(tmp_path: Path):
     np.testing.assert_array_equal(on_disk[..., ::-1], ep.observations["rgb_primary"].data)
 
 
+def test_bgr_to_rgb_reverses_the_channels_of_any_stack():
+    from tasks.raw_format import bgr_to_rgb
+
+    rng = np.random.default_rng(3)
+    rgba = rng.integers(0, 255, (5, 7, 9, 4), dtype=np.uint8)
+    for frames in (
+        rgba[..., :3].copy(),  # uint8: through OpenCV
+        rgba[..., :3],  # a strided view (PNG with alpha, sliced)
+        rng.integers(0, 65535, (2, 4, 6, 3), dtype=np.uint16),  # other dtypes: numpy
+        np.zeros((0, 4, 6, 3), np.uint8),
+    ):
+        out = bgr_to_rgb(frames)
+        assert out.dtype == frames.dtype and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, frames[..., ::-1])
+    frames = rgba[..., :3].copy()
+    bgr_to_rgb(frames)
+    np.testing.assert_array_equal(frames, rgba[..., :3])  # the input is left as it was
+
+
 def test_jpeg_decodes_close(tmp_path: Path):
     ep = make_episode()
     flat = np.zeros_like(ep.observations["rgb_primary"].data)
