@@ -154,6 +154,8 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     for i in range(n):
         with phil:
             offset = ds.id.get_chunk_info(i).chunk_offset
+            if any(o >= s for o, s in zip(offset, shape, strict=True)):
+                return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
             mask, stored = ds.id.read_direct_chunk(offset)
         if mask & 1:  # the (optional) deflate filter was skipped: stored as it is
             data = bytes(stored)

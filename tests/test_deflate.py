@@ -137,6 +137,23 @@ def test_read_array_fills_unwritten_chunks_and_takes_unfiltered_ones_as_stored(t
         np.testing.assert_array_equal(read_array(f["x"]), expected)
 
 
+def test_read_array_reads_resized_datasets_as_h5py_does(tmp_path):
+    from tasks.deflate import read_array
+
+    data = np.arange(6 * 5 * 4, dtype=np.float32).reshape(6, 5, 4)
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        grown = f.create_dataset("grown", data=data[:2], maxshape=(None, 5, 4), chunks=(4, 5, 4), compression="gzip")
+        grown.resize(6, axis=0)
+        grown[2:] = data[2:]
+        shrunk = f.create_dataset("shrunk", data=data, maxshape=(None, 5, 4), chunks=(1, 5, 4), compression="gzip")
+        shrunk.resize(3, axis=0)
+        f.create_dataset("wide", data=data[:2], maxshape=(None, 5, 4), chunks=(64, 5, 4), compression="gzip")
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        for name, expected in (("grown", data), ("shrunk", data[:3]), ("wide", data[:2])):
+            np.testing.assert_array_equal(read_array(f[name]), expected)
+            np.testing.assert_array_equal(read_array(f[name]), f[name][()])
+
+
 def test_read_array_leaves_other_layouts_and_damaged_chunks_to_h5py(tmp_path):
     from tasks.deflate import _inflated, read_array
 
