@@ -25,6 +25,8 @@ HDF5 export's), so that a chunk is always ``compress(frame, level)``.
 
 from __future__ import annotations
 
+import math
+
 import deflate as libdeflate
 import h5py
 import numpy as np
@@ -125,8 +127,9 @@ def read_array(ds: h5py.Dataset) -> np.ndarray:
 
     The same array as ``ds[()]`` (a zlib stream inflates to one sequence of bytes), 2.3-2.5x
     faster on camera streams (h5py's deflate filter is zlib's: 300-330 against 131 ms for a
-    simulated 256 px episode's RGB, ``bench/bench_build.py --image-size 256``). Any other
-    dataset, and one with a chunk libdeflate cannot inflate to its size, is read by h5py, so a
+    simulated 256 px episode's RGB stack; ``bench/bench_raw_read.py`` for whole raw episodes).
+    Any other dataset, one whose shape cannot be allocated (a corrupt dataspace: h5py's error
+    names it) and one with a chunk libdeflate cannot inflate to its size are read by h5py, so a
     damaged file fails as h5py fails on it.
     """
     fast = _inflated(ds)
@@ -146,11 +149,14 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     if not _gzip_only(ds):
         return None
     chunk, shape = tuple(ds.chunks), tuple(ds.shape)
-    size = int(np.prod(chunk)) * ds.dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
+    size = math.prod(chunk) * ds.dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
     with phil:
         n = ds.id.get_num_chunks()
-    grid = int(np.prod([-(-s // c) for s, c in zip(shape, chunk, strict=True)]))
-    out = np.empty(shape, ds.dtype) if n == grid else np.full(shape, ds.fillvalue, ds.dtype)
+    grid = math.prod(-(-s // c) for s, c in zip(shape, chunk, strict=True))
+    try:
+        out = np.empty(shape, ds.dtype) if n == grid else np.full(shape, ds.fillvalue, ds.dtype)
+    except ValueError:  # larger than numpy can index
+        return None
     for i in range(n):
         with phil:
             offset = ds.id.get_chunk_info(i).chunk_offset
