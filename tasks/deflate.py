@@ -149,6 +149,8 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     if not _gzip_only(ds):
         return None
     chunk, shape = tuple(ds.chunks), tuple(ds.shape)
+    if len(chunk) != len(shape) or min(chunk) <= 0:  # a corrupt layout message: h5py's error names it
+        return None
     size = math.prod(chunk) * ds.dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
     with phil:
         n = ds.id.get_num_chunks()
@@ -158,11 +160,14 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     except ValueError:  # larger than numpy can index
         return None
     for i in range(n):
-        with phil:
-            offset = ds.id.get_chunk_info(i).chunk_offset
-            if any(o >= s for o, s in zip(offset, shape, strict=True)):
-                return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
-            mask, stored = ds.id.read_direct_chunk(offset)
+        try:
+            with phil:
+                offset = ds.id.get_chunk_info(i).chunk_offset
+                if any(o >= s for o, s in zip(offset, shape, strict=True)):
+                    return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
+                mask, stored = ds.id.read_direct_chunk(offset)
+        except (OSError, RuntimeError):  # a damaged chunk index: h5py's own read raises its error
+            return None
         if mask & 1:  # the (optional) deflate filter was skipped: stored as it is
             data = bytes(stored)
         else:
@@ -174,5 +179,8 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
             return None
         block = np.frombuffer(data, ds.dtype).reshape(chunk)
         where = tuple(slice(o, min(o + c, s)) for o, c, s in zip(offset, chunk, shape, strict=True))
-        out[where] = block[tuple(slice(0, w.stop - w.start) for w in where)]
+        try:
+            out[where] = block[tuple(slice(0, w.stop - w.start) for w in where)]
+        except ValueError:  # an offset off the chunk grid (a corrupt chunk index)
+            return None
     return out

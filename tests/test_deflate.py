@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tasks.deflate import compress, create_frames, decompress, get_chunk, write_frames
+from tasks.deflate import compress, create_frames, decompress, get_chunk, read_array, write_frames
 from tasks.paths import PROJECT_ROOT
 
 _THREADS = """
@@ -122,7 +122,7 @@ def test_read_array_inflates_gzip_chunks_with_libdeflate_to_h5pys_values(tmp_pat
 
 
 def test_read_array_fills_unwritten_chunks_and_takes_unfiltered_ones_as_stored(tmp_path):
-    from tasks.deflate import _inflated, read_array
+    from tasks.deflate import _inflated
 
     frame = np.arange(12, dtype=np.int16).reshape(3, 4)
     with h5py.File(tmp_path / "s.h5", "w") as f:
@@ -138,7 +138,6 @@ def test_read_array_fills_unwritten_chunks_and_takes_unfiltered_ones_as_stored(t
 
 
 def test_read_array_reads_resized_datasets_as_h5py_does(tmp_path):
-    from tasks.deflate import read_array
 
     data = np.arange(6 * 5 * 4, dtype=np.float32).reshape(6, 5, 4)
     with h5py.File(tmp_path / "s.h5", "w") as f:
@@ -155,7 +154,7 @@ def test_read_array_reads_resized_datasets_as_h5py_does(tmp_path):
 
 
 def test_read_array_leaves_other_layouts_and_damaged_chunks_to_h5py(tmp_path):
-    from tasks.deflate import _inflated, read_array
+    from tasks.deflate import _inflated
 
     rgb = _stacks()["per_frame"][0]
     with h5py.File(tmp_path / "s.h5", "w") as f:
@@ -197,3 +196,34 @@ def test_reference_rig_episodes_read_the_same_through_libdeflate(reference_rig, 
         from tasks.deflate import _inflated
 
         assert _inflated(f["observations/rgb_primary/data"]) is not None  # the fast path, not h5py's
+
+
+def test_a_damaged_raw_file_reads_or_fails_as_through_h5py(tmp_path, monkeypatch):
+    """200 raw files with random bytes overwritten: libdeflate's read gives h5py's arrays, or the same rejection."""
+    from tasks import raw_format
+    from tests.factories import make_episode
+
+    src = tmp_path / "s" / "ep-0001.h5"
+    raw_format.write_raw_episode(src, make_episode())
+    base, rng = src.read_bytes(), np.random.default_rng(0)
+
+    def outcome(path, reader):
+        monkeypatch.setattr(raw_format, "read_array", reader)
+        try:
+            ep = raw_format.read_raw_episode(path)
+        except raw_format.RawEpisodeError as exc:
+            return "rejected", exc.check
+        return "read", {k: (v.data.dtype, v.data.tobytes()) for k, v in ep.observations.items()}
+
+    seen = set()
+    for i in range(200):
+        data = bytearray(base)
+        for _ in range(int(rng.integers(1, 6))):
+            data[int(rng.integers(2048, len(data)))] = int(rng.integers(0, 256))
+        path = tmp_path / f"t{i}" / "ep-0001.h5"
+        path.parent.mkdir()
+        path.write_bytes(bytes(data))
+        fast = outcome(path, read_array)
+        assert fast == outcome(path, lambda ds: ds[()]), i
+        seen.add(fast[0])
+    assert seen == {"read", "rejected"}  # both kinds of file were made
