@@ -151,12 +151,15 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     chunk, shape = tuple(ds.chunks), tuple(ds.shape)
     if len(chunk) != len(shape) or min(chunk) <= 0:  # a corrupt layout message: h5py's error names it
         return None
-    size = math.prod(chunk) * ds.dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
+    # the dtype as h5py's read gives it: native byte order spelled "=" ("<f4" has buffer format "<f",
+    # which pybind11 libraries such as Open3D refuse)
+    dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
+    size = math.prod(chunk) * dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
     with phil:
         n = ds.id.get_num_chunks()
     grid = math.prod(-(-s // c) for s, c in zip(shape, chunk, strict=True))
     try:
-        out = np.empty(shape, ds.dtype) if n == grid else np.full(shape, ds.fillvalue, ds.dtype)
+        out = np.empty(shape, dtype) if n == grid else np.full(shape, ds.fillvalue, dtype)
     except ValueError:  # larger than numpy can index
         return None
     for i in range(n):
@@ -177,7 +180,7 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
                 return None
         if len(data) != size:
             return None
-        block = np.frombuffer(data, ds.dtype).reshape(chunk)
+        block = np.frombuffer(data, dtype).reshape(chunk)
         where = tuple(slice(o, min(o + c, s)) for o, c, s in zip(offset, chunk, shape, strict=True))
         try:
             out[where] = block[tuple(slice(0, w.stop - w.start) for w in where)]

@@ -116,6 +116,7 @@ def test_read_array_inflates_gzip_chunks_with_libdeflate_to_h5pys_values(tmp_pat
             calls.clear()
             got = mod.read_array(f[name])
             assert got.dtype == f[name].dtype == data.dtype, name
+            assert memoryview(got).format == memoryview(f[name][()]).format, name  # "f", not "<f": Open3D takes it
             np.testing.assert_array_equal(got, data)
             np.testing.assert_array_equal(got, f[name][()])
             assert len(calls) == f[name].id.get_num_chunks() > 0, name  # every chunk by libdeflate, none by h5py
