@@ -335,6 +335,7 @@ def assemble_dataset(
     staging = root / f".staging-{version}-{uuid.uuid4().hex[:8]}"
     staging.mkdir()
     early: publish_mod.EarlyDigests | None = None
+    drawing: presentation.EarlyDrawing | None = None
     try:
         consistency = {r["episode_id"]: consistency_metadata(r) for r in records if r.get("episode_id") in splits}
         exp = export_stage.export_episodes(records, splits, consistency, ctx, staging, rlds=(dataset, version))
@@ -345,13 +346,9 @@ def assemble_dataset(
         rlds_key, rlds_episodes = rlds_counts.pop("key"), rlds_counts.pop("episode_keys")
         digest_memo = ctx.cache.root / "fingerprints"  # the linked cache entries' sha256, by inode
         early = publish_mod.EarlyDigests(staging, digest_memo)  # the exports' sha256 while the loaders run
-        verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
+        # what does not depend on the loaders' verdict is written before they run; the preview sheets
+        # and the card's plots are drawn on a thread meanwhile, from a draft of the report
         write_json_atomic(staging / "splits.json", result.to_json(ledger))
-        previews = _copy_previews(records, staging)
-        sheets = presentation.preview_sheets(records, ctx, staging)
-        for eid, rel in sheets.pop("paths").items():
-            previews.setdefault(eid, {})["contact_sheet"] = rel
-        write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         write_bytes_atomic(staging / "modality_spec.md", modality_spec_markdown(ctx.spec).encode())
         catalogue = load_catalogue(ctx.language_conf("tasks.yaml"), ctx.spec.names)
         write_bytes_atomic(staging / "tasks.md", tasks_markdown(catalogue, ctx.spec.names).encode())
@@ -359,6 +356,15 @@ def assemble_dataset(
         language, language_notes = language_mod.dataset_summary(records, catalogue)
         write_json_atomic(staging / "conventions.json", conventions(ctx.cfg))
         _copy_assets(records, ctx, staging)
+        draft = build_report(dataset, version, records, splits, {}, [], wall_seconds=0.0)
+        draft.update(language=language, stats={k: v for k, v in stats.items() if k != "seconds"})
+        drawing = presentation.EarlyDrawing(draft, records, ctx, staging)
+        verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
+        sheets, drawn = drawing.result()
+        previews = _copy_previews(records, staging)
+        for eid, rel in sheets.pop("paths").items():
+            previews.setdefault(eid, {})["contact_sheet"] = rel
+        write_bytes_atomic(staging / "review_queue.csv", review_queue_csv(records, previews).encode())
         stages = stage_totals(
             records,
             {
@@ -391,7 +397,7 @@ def assemble_dataset(
         report["layouts"] = layouts["files"]
         report["verify"] = verified
         report.update(published=True, content_key=ckey, recomputed=recomputed)
-        shown = presentation.card_and_review_page(report, records, staging, previews)
+        shown = presentation.card_and_review_page(report, records, staging, previews, drawn)
         report["card"] = {"files": shown["files"]}
         report["stages"][Stage.REPORT.value] = {
             "computed": 1,
@@ -417,6 +423,8 @@ def assemble_dataset(
         )
         publish_mod.publish(staging, root / version)
     finally:
+        if drawing is not None:
+            drawing.cancel()
         if early is not None:
             early.cancel()
         if staging.exists():

@@ -1,15 +1,20 @@
 """What a person reads and looks at in an export: preview sheets of flagged episodes, the card, the review page.
 
-Runs after the report is assembled (the card and the page read it) and before it is written. The
-contact sheet of each flagged episode is cached on its processed episode's key, so a rebuild that
-changes nothing renders nothing; the card, its plots and the page are rewritten every build (they
-read the whole dataset, and cost milliseconds).
+The card and the page read the report, so they are written once it is assembled, before it is
+written. The preview sheets and the card's plots do not depend on the verify loaders' verdict:
+:class:`EarlyDrawing` draws them on a background thread while the loaders run (this process only
+waits for them then), from a draft of the report. The contact sheet of each flagged episode is
+cached on its processed episode's key, so a rebuild that changes nothing renders nothing; the
+card, its plots and the page are rewritten every build (they read the whole dataset).
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
+from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -52,24 +57,75 @@ def preview_sheets(records: list[dict[str, Any]], ctx: BuildContext, staging: Pa
     return out
 
 
+def processed_files(records: list[dict[str, Any]]) -> dict[str, Path]:
+    """The processed file of every non-rejected episode that has one, by episode id (what the card reads)."""
+    return {
+        r["episode_id"]: Path(r["paths"]["processed"])
+        for r in records
+        if r["status"] != Status.REJECTED.value and r.get("paths", {}).get("processed")
+    }
+
+
+class EarlyDrawing:
+    """The preview sheets and the card's plots, drawn on one background thread while the verify loaders run.
+
+    ``draft``: the report as it stands before verification (its episodes, summary, language and
+    stats: what the plots are drawn from). The card is written after verification from the final
+    report; :func:`card_and_review_page` draws the plots again if its facts give other plot data.
+    Matplotlib and OpenCV are used on this one thread only while it runs.
+    """
+
+    def __init__(self, draft: dict[str, Any], records: list[dict[str, Any]], ctx: BuildContext, staging: Path) -> None:
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="card-drawing")
+        self._job = self._pool.submit(self._draw, draft, records, ctx, staging)
+
+    @staticmethod
+    def _draw(
+        draft: dict[str, Any], records: list[dict[str, Any]], ctx: BuildContext, staging: Path
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        sheets = preview_sheets(records, ctx, staging)
+        inputs = card_facts.plot_inputs(card_facts.card_facts(draft, processed_files(records), staging))
+        dataset_card.draw_plots(inputs, staging)
+        return sheets, inputs
+
+    def result(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Wait for the drawing: (:func:`preview_sheets`' result, the plot inputs drawn); re-raises its error."""
+        try:
+            return self._job.result()
+        finally:
+            self._pool.shutdown()
+
+    def cancel(self) -> None:
+        """Wait for the drawing to end, its result or error dropped (the staged version is being discarded)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _same_plot_data(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Equal plot inputs (NaN equal to NaN: both spelled the same in JSON)."""
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
 def card_and_review_page(
     report: dict[str, Any],
     records: list[dict[str, Any]],
     staging: Path,
     previews: dict[str, dict[str, str]],
+    drawn: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """``dataset_card.md`` + ``plots/*.png`` and ``review.html`` into the staged export.
+
+    ``drawn``: the plot inputs :class:`EarlyDrawing` drew; the plots are drawn (again) unless the
+    report's facts give the same.
 
     Returns:
         The files written (export-relative).
     """
-    processed = {
-        r["episode_id"]: Path(r["paths"]["processed"])
-        for r in records
-        if r["status"] != Status.REJECTED.value and r.get("paths", {}).get("processed")
-    }
-    facts = card_facts.card_facts(report, processed, staging)
-    card = dataset_card.write_card(facts, staging)
+    facts = card_facts.card_facts(report, processed_files(records), staging)
+    early = drawn is not None and _same_plot_data(drawn, card_facts.plot_inputs(facts))
+    if drawn is not None and not early:  # drawn from other data: none of those plots stays
+        for rel in card_facts.PLOT_FILES.values():
+            (staging / rel).unlink(missing_ok=True)
+    card = dataset_card.write_card(facts, staging, plots_drawn=early)
     plots = [
         (name.replace("_", " "), rel) for name, rel in card_facts.PLOT_FILES.items() if (staging / rel).is_file()
     ]

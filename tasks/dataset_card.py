@@ -1,7 +1,7 @@
 """``dataset_card.md`` of an export, rendered by a pure function from ``tasks.card_facts.CardFacts``.
 
 Every number is computed from the facts (nothing is written by hand, so the card cannot drift from the
-data); ``write_card`` writes the plots and the card into the export.
+data); ``write_card`` writes the plots and the card into the export, ``draw_plots`` the plots alone.
 """
 
 from __future__ import annotations
@@ -568,23 +568,29 @@ def card_markdown(facts: CardFacts) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
-def write_plots(facts: CardFacts, export_dir: Path) -> dict[str, Path]:
-    """Write every plot that has data under ``export_dir`` (paths as in ``PLOT_FILES``); returns name -> path."""
+def draw_plots(inputs: Mapping[str, Mapping[str, Any]], export_dir: Path) -> dict[str, Path]:
+    """Write the plots of ``inputs`` (:func:`tasks.card_facts.plot_inputs`) under ``export_dir``; name -> path."""
     writers = {
         "episode_length": plots.episode_lengths,
         "lag_per_check": plots.lag_per_check,
         "flag_rate_per_task": plots.flag_rate_per_task,
         "action_statistics": plots.action_statistics,
     }
-    return {
-        name: writers[name](out=Path(export_dir) / PLOT_FILES[name], **kwargs)
-        for name, kwargs in plot_inputs(facts).items()
-    }
+    return {name: writers[name](out=Path(export_dir) / PLOT_FILES[name], **kwargs) for name, kwargs in inputs.items()}
 
 
-def write_card(facts: CardFacts, export_dir: Path) -> Path:
-    """Write the plots and ``dataset_card.md`` into the export folder (each atomically); returns the card's path."""
-    write_plots(facts, export_dir)
+def write_plots(facts: CardFacts, export_dir: Path) -> dict[str, Path]:
+    """Write every plot that has data under ``export_dir`` (paths as in ``PLOT_FILES``); returns name -> path."""
+    return draw_plots(plot_inputs(facts), export_dir)
+
+
+def write_card(facts: CardFacts, export_dir: Path, *, plots_drawn: bool = False) -> Path:
+    """Write the plots and ``dataset_card.md`` into the export folder (each atomically); returns the card's path.
+
+    ``plots_drawn``: the plots of these facts are there already (drawn while the loaders ran), only the text is written.
+    """
+    if not plots_drawn:
+        write_plots(facts, export_dir)
     path = Path(export_dir) / CARD_FILE
     write_bytes_atomic(path, card_markdown(facts).encode("utf-8"))
     return path

@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from flows import dataset_stages, export_stage
+from flows import dataset_stages, export_stage, presentation
 from flows.context import load_context
 from flows.episode_stages import new_record
 from flows.fanout import discover, run_episode
+from tasks import dataset_card, plots
 from tasks import language as language_mod
-from tasks import plots
 from tasks.atomic import write_bytes_atomic, write_json_atomic
 from tasks.card_facts import PLOT_FILES, availability, card_facts, load_snippets
 from tasks.conventions import conventions
@@ -103,6 +103,8 @@ def built(tmp_path_factory) -> SimpleNamespace:
         facts=facts,
         card=card_path.read_text(encoding="utf-8"),
         card_path=card_path,
+        ctx=ctx,
+        records=records,
     )
 
 
@@ -498,6 +500,46 @@ def test_plots_are_byte_identical_when_written_again(built, tmp_path):
     assert sorted(again) == sorted(PLOT_FILES)
     for name, path in again.items():
         assert path.read_bytes() == (built.export_dir / PLOT_FILES[name]).read_bytes(), name
+
+
+def _staged_without_card(built, dest: Path) -> Path:
+    """The export folder as ``assemble_dataset`` has it before the card: no card, no plots."""
+    shutil.copytree(built.export_dir, dest, ignore=shutil.ignore_patterns("plots", "dataset_card.md", "review.html"))
+    return dest
+
+
+def test_early_drawing_draws_the_plots_and_sheets_the_card_would(built, tmp_path):
+    staging = _staged_without_card(built, tmp_path / "staging")
+    sheets, drawn = presentation.EarlyDrawing(built.report, built.records, built.ctx, staging).result()
+    for rel in PLOT_FILES.values():
+        assert (staging / rel).read_bytes() == (built.export_dir / rel).read_bytes(), rel
+    flagged = sorted(r["episode_id"] for r in built.records if r["status"] == "flagged")
+    assert flagged and sorted(sheets["paths"]) == flagged
+    for eid, rel in sheets["paths"].items():
+        assert rel == f"previews/{eid}/sheet.png" and (staging / rel).stat().st_size > 1000
+    stamps = {rel: (staging / rel).stat().st_mtime_ns for rel in PLOT_FILES.values()}
+    shown = presentation.card_and_review_page(built.report, built.records, staging, {}, drawn)
+    assert {rel: (staging / rel).stat().st_mtime_ns for rel in PLOT_FILES.values()} == stamps  # not drawn again
+    assert (staging / "dataset_card.md").read_text(encoding="utf-8") == built.card
+    assert shown["files"] == ["dataset_card.md", "review.html", *PLOT_FILES.values()]
+
+
+def test_plots_drawn_from_other_data_are_drawn_again_and_none_of_them_stays(built, tmp_path):
+    staging = _staged_without_card(built, tmp_path / "staging")
+    (staging / "stats.json").unlink()  # no statistics in the final facts: no action statistics plot
+    report = {k: v for k, v in built.report.items() if k != "stats"}
+    stale = {"episode_length": {"lengths": {"ok": [3, 4, 5]}, "control_hz": 10.0}}
+    (staging / "plots").mkdir()
+    drawn = dataset_card.draw_plots(stale, staging)["episode_length"]
+    assert drawn.read_bytes() != (built.export_dir / PLOT_FILES["episode_length"]).read_bytes()
+    stray = staging / PLOT_FILES["action_statistics"]
+    stray.write_bytes(b"drawn from a draft that had statistics")
+    shown = presentation.card_and_review_page(report, built.records, staging, {}, stale)
+    assert not stray.exists()
+    assert PLOT_FILES["action_statistics"] not in shown["files"]
+    for name in ("episode_length", "lag_per_check", "flag_rate_per_task"):
+        rel = PLOT_FILES[name]
+        assert rel in shown["files"] and (staging / rel).read_bytes() == (built.export_dir / rel).read_bytes(), rel
 
 
 def test_plot_functions_refuse_empty_data(tmp_path):

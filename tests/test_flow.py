@@ -7,6 +7,7 @@ import html
 import json
 import re
 import shutil
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -474,6 +475,34 @@ def test_review_decisions_apply_without_recomputing(sim: Path, first: dict, tmp_
     assert not (out / "processed" / f"{ok[0]}.h5").exists()
     export = out / "export" / rep["dataset"] / rep["version"]
     assert (export / "hdf5" / got[flagged[0]]["split"] / f"{flagged[0]}.h5").is_file()
+
+
+def test_card_plots_and_preview_sheets_are_drawn_while_the_loaders_run(
+    sim: Path, first: dict, tmp_path: Path, monkeypatch
+):
+    from flows import export_stage
+    from tasks.card_facts import PLOT_FILES
+
+    published = first["out"] / "export" / first["report"]["dataset"] / first["report"]["version"]
+    sheets = sorted(p.relative_to(published).as_posix() for p in published.glob("previews/*/sheet.png"))
+    want = sorted([*PLOT_FILES.values(), *sheets])
+    assert sheets and all((published / rel).is_file() for rel in want)
+    real, seen = export_stage.verify, {}
+
+    def watching(staging: Path, *args, **kw):  # the loaders' stage: what is drawn before it returns
+        deadline = time.monotonic() + 120
+        while not all((staging / rel).is_file() for rel in want) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        seen["drawn"] = sorted(rel for rel in want if (staging / rel).is_file())
+        return real(staging, *args, **kw)
+
+    monkeypatch.setattr(export_stage, "verify", watching)
+    rep = run_build(sim / "raw", sim / "calib", _fork(first, tmp_path), TEST_PIPELINE, version="0.9.0")
+    assert rep["version"] == "0.9.0" and rep["published"]
+    assert seen["drawn"] == want
+    again = tmp_path / "out" / "export" / rep["dataset"] / "0.9.0"
+    for rel in want:  # drawn from the draft, the same as the first build drew after its loaders
+        assert (again / rel).read_bytes() == (published / rel).read_bytes(), rel
 
 
 def test_consistency_threshold_edit_skips_alignment_and_kinematics(sim: Path, first: dict, tmp_path: Path):
