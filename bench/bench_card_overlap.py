@@ -37,7 +37,7 @@ class AfterLoaders:
     def __init__(self, draft: dict[str, Any], records: list[dict[str, Any]], ctx: Any, staging: Path) -> None:
         self.args = (draft, records, ctx, staging)
 
-    def result(self) -> tuple[dict[str, Any], dict[str, Any]]:
+    def result(self) -> Any:
         return AfterLoaders.draw(*self.args)
 
     def cancel(self) -> None:

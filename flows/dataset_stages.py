@@ -360,7 +360,8 @@ def assemble_dataset(
         draft.update(language=language, stats={k: v for k, v in stats.items() if k != "seconds"})
         drawing = presentation.EarlyDrawing(draft, records, ctx, staging)
         verified = export_stage.verify(staging, ctx, dataset, version, keys, rlds_key, rlds_episodes)
-        sheets, drawn = drawing.result()
+        drawn = drawing.result()
+        sheets = dict(drawn.sheets)
         previews = _copy_previews(records, staging)
         for eid, rel in sheets.pop("paths").items():
             previews.setdefault(eid, {})["contact_sheet"] = rel

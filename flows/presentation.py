@@ -15,6 +15,7 @@ import shutil
 import time
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,15 @@ def processed_files(records: list[dict[str, Any]]) -> dict[str, Path]:
     }
 
 
+@dataclass(frozen=True)
+class Drawn:
+    """What :class:`EarlyDrawing` drew: :func:`preview_sheets`' result, the plots' inputs, the episodes' card facts."""
+
+    sheets: dict[str, Any]
+    plot_inputs: dict[str, Any]
+    episodes: dict[str, card_facts.EpisodeFacts]  # by episode id: the card does not read their files again
+
+
 class EarlyDrawing:
     """The preview sheets and the card's plots, drawn on one background thread while the verify loaders run.
 
@@ -80,16 +90,15 @@ class EarlyDrawing:
         self._job = self._pool.submit(self._draw, draft, records, ctx, staging)
 
     @staticmethod
-    def _draw(
-        draft: dict[str, Any], records: list[dict[str, Any]], ctx: BuildContext, staging: Path
-    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _draw(draft: dict[str, Any], records: list[dict[str, Any]], ctx: BuildContext, staging: Path) -> Drawn:
         sheets = preview_sheets(records, ctx, staging)
-        inputs = card_facts.plot_inputs(card_facts.card_facts(draft, processed_files(records), staging))
+        facts = card_facts.card_facts(draft, processed_files(records), staging)
+        inputs = card_facts.plot_inputs(facts)
         dataset_card.draw_plots(inputs, staging)
-        return sheets, inputs
+        return Drawn(sheets, inputs, {e.episode_id: e for e in facts.episodes})
 
-    def result(self) -> tuple[dict[str, Any], dict[str, Any]]:
-        """Wait for the drawing: (:func:`preview_sheets`' result, the plot inputs drawn); re-raises its error."""
+    def result(self) -> Drawn:
+        """Wait for the drawing; re-raises its error."""
         try:
             return self._job.result()
         finally:
@@ -110,18 +119,19 @@ def card_and_review_page(
     records: list[dict[str, Any]],
     staging: Path,
     previews: dict[str, dict[str, str]],
-    drawn: Mapping[str, Any] | None = None,
+    drawn: Drawn | None = None,
 ) -> dict[str, Any]:
     """``dataset_card.md`` + ``plots/*.png`` and ``review.html`` into the staged export.
 
-    ``drawn``: the plot inputs :class:`EarlyDrawing` drew; the plots are drawn (again) unless the
-    report's facts give the same.
+    ``drawn``: what :class:`EarlyDrawing` drew; the plots are drawn (again) unless the report's
+    facts give the same plot inputs, and the episodes' facts it gathered are not read again.
 
     Returns:
         The files written (export-relative).
     """
-    facts = card_facts.card_facts(report, processed_files(records), staging)
-    early = drawn is not None and _same_plot_data(drawn, card_facts.plot_inputs(facts))
+    read = drawn.episodes if drawn is not None else None
+    facts = card_facts.card_facts(report, processed_files(records), staging, read=read)
+    early = drawn is not None and _same_plot_data(drawn.plot_inputs, card_facts.plot_inputs(facts))
     if drawn is not None and not early:  # drawn from other data: none of those plots stays
         for rel in card_facts.PLOT_FILES.values():
             (staging / rel).unlink(missing_ok=True)

@@ -243,6 +243,7 @@ def card_facts(
     export_dir: Path,
     *,
     completion_floor: float = DEFAULT_COMPLETION_FLOOR,
+    read: Mapping[str, EpisodeFacts] | None = None,
 ) -> CardFacts:
     """Gather the facts of one export for its card.
 
@@ -252,6 +253,9 @@ def card_facts(
         export_dir: The export version folder, already holding splits.json, conventions.json, load_example.py
             (and stats.json when there is a train split), calibration/ and robots/.
         completion_floor: Depth completion below which the card counts a step or an episode as poor.
+        read: Episode id -> its facts gathered before from the same processed file with the same
+            ``completion_floor`` (an earlier call's ``episodes``); taken when its status and split
+            are the ones here, so that file is not read again.
 
     Returns:
         The facts.
@@ -280,9 +284,10 @@ def card_facts(
     assigned = splits.get("episodes", {})
     episodes, names_seen = [], {}
     for eid in sorted(processed):
-        facts = read_episode(
-            Path(processed[eid]), status=kept[eid]["status"], split=assigned.get(eid), completion_floor=completion_floor
-        )
+        status, split = kept[eid]["status"], assigned.get(eid)
+        facts = (read or {}).get(eid)
+        if facts is None or (facts.status, facts.split) != (status, split):
+            facts = read_episode(Path(processed[eid]), status=status, split=split, completion_floor=completion_floor)
         names_seen.setdefault(facts.mask_names, eid)
         episodes.append(facts)
     if len(names_seen) > 1:

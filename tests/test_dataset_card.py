@@ -8,6 +8,7 @@ robots/), and the report dict comes from ``build_report``.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -25,6 +26,7 @@ from flows import dataset_stages, export_stage, presentation
 from flows.context import load_context
 from flows.episode_stages import new_record
 from flows.fanout import discover, run_episode
+from tasks import card_facts as card_facts_mod
 from tasks import dataset_card, plots
 from tasks import language as language_mod
 from tasks.atomic import write_bytes_atomic, write_json_atomic
@@ -508,16 +510,22 @@ def _staged_without_card(built, dest: Path) -> Path:
     return dest
 
 
-def test_early_drawing_draws_the_plots_and_sheets_the_card_would(built, tmp_path):
+def test_early_drawing_draws_the_plots_and_sheets_the_card_would(built, tmp_path, monkeypatch):
     staging = _staged_without_card(built, tmp_path / "staging")
-    sheets, drawn = presentation.EarlyDrawing(built.report, built.records, built.ctx, staging).result()
+    drawn = presentation.EarlyDrawing(built.report, built.records, built.ctx, staging).result()
     for rel in PLOT_FILES.values():
         assert (staging / rel).read_bytes() == (built.export_dir / rel).read_bytes(), rel
     flagged = sorted(r["episode_id"] for r in built.records if r["status"] == "flagged")
-    assert flagged and sorted(sheets["paths"]) == flagged
-    for eid, rel in sheets["paths"].items():
+    assert flagged and sorted(drawn.sheets["paths"]) == flagged
+    for eid, rel in drawn.sheets["paths"].items():
         assert rel == f"previews/{eid}/sheet.png" and (staging / rel).stat().st_size > 1000
+    assert drawn.episodes == {e.episode_id: e for e in built.facts.episodes}
     stamps = {rel: (staging / rel).stat().st_mtime_ns for rel in PLOT_FILES.values()}
+
+    def unread(path, **kw):
+        raise AssertionError(f"{path} read again")
+
+    monkeypatch.setattr(card_facts_mod, "read_episode", unread)  # the card takes the episodes' facts drawn
     shown = presentation.card_and_review_page(built.report, built.records, staging, {}, drawn)
     assert {rel: (staging / rel).stat().st_mtime_ns for rel in PLOT_FILES.values()} == stamps  # not drawn again
     assert (staging / "dataset_card.md").read_text(encoding="utf-8") == built.card
@@ -534,12 +542,23 @@ def test_plots_drawn_from_other_data_are_drawn_again_and_none_of_them_stays(buil
     assert drawn.read_bytes() != (built.export_dir / PLOT_FILES["episode_length"]).read_bytes()
     stray = staging / PLOT_FILES["action_statistics"]
     stray.write_bytes(b"drawn from a draft that had statistics")
-    shown = presentation.card_and_review_page(report, built.records, staging, {}, stale)
+    shown = presentation.card_and_review_page(report, built.records, staging, {}, presentation.Drawn({}, stale, {}))
     assert not stray.exists()
     assert PLOT_FILES["action_statistics"] not in shown["files"]
     for name in ("episode_length", "lag_per_check", "flag_rate_per_task"):
         rel = PLOT_FILES[name]
         assert rel in shown["files"] and (staging / rel).read_bytes() == (built.export_dir / rel).read_bytes(), rel
+
+
+def test_episode_facts_read_before_are_taken_only_for_the_same_status_and_split(built):
+    eid = built.facts.episodes[0].episode_id
+    other = dataclasses.replace(built.facts.episodes[0], status="flagged", split="elsewhere", steps=-1)
+    fake = dataclasses.replace(built.facts.episodes[1], steps=-2)
+    read = {eid: other, fake.episode_id: fake}
+    facts = card_facts(built.report, built.processed, built.export_dir, read=read)
+    by_id = {e.episode_id: e for e in facts.episodes}
+    assert by_id[eid] == built.facts.episodes[0]  # another status and split: its file read again
+    assert by_id[fake.episode_id].steps == -2  # the same: taken as given, its file not read
 
 
 def test_plot_functions_refuse_empty_data(tmp_path):
