@@ -6,10 +6,14 @@ episodes (one frame per chunk, BGR), the CPU milliseconds per episode and MB/s (
 of :func:`tasks.raw_format.read_raw_episode`:
 - as the build reads: gzip chunks inflated by libdeflate (:func:`tasks.deflate.read_array`), BGR
   frames turned RGB by OpenCV (:func:`tasks.raw_format.bgr_to_rgb`);
+- the same, with the chunk index looked up once per chunk (``get_chunk_info(i)``, session 17's
+  reader) instead of walked once (``H5Dchunk_iter``);
 - with every dataset read by h5py's own deflate filter (zlib), BGR by OpenCV;
 - the baseline, session 15's reader: h5py's filter, and numpy's copy of the reversed channels.
 They alternate, three rounds each, and the figures are the medians; all give the same arrays
-(``tests/test_deflate.py``, ``tests/test_raw_format.py``). Never asserts.
+(``tests/test_deflate.py``, ``tests/test_raw_format.py``). Then the chunk index of one camera
+stack of 500, 2,000 and 8,000 one-frame chunks (a 30 Hz camera's 17 s, 67 s and 4.4 min), walked
+once against looked up once per chunk: the lookups grow with the square of the chunks. Never asserts.
 
 Run: .venv/bin/python bench/bench_raw_read.py [--episodes 6] [--image-size 256]
 """
@@ -25,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks import raw_format
+from tasks import deflate, raw_format
 from tasks.deflate import read_array
 from tasks.raw_format import bgr_to_rgb
 
@@ -36,12 +40,26 @@ def _h5py_read(ds):  # the baseline: h5py's deflate filter for every dataset
     return ds[()]
 
 
+def _indexed_offsets(ds):  # session 17's chunk lookups: the index walked from its start for each chunk
+    with deflate.phil:
+        return [tuple(ds.id.get_chunk_info(i).chunk_offset) for i in range(ds.id.get_num_chunks())]
+
+
+def _read_indexed(ds):  # the build's reader with session 17's chunk lookups
+    walk, deflate._chunk_offsets = deflate._chunk_offsets, _indexed_offsets
+    try:
+        return read_array(ds)
+    finally:
+        deflate._chunk_offsets = walk
+
+
 def _numpy_flip(frames):  # the baseline's BGR -> RGB
     return np.ascontiguousarray(frames[..., ::-1])
 
 
 READERS = {  # name: (read_array, bgr_to_rgb)
     "libdeflate + OpenCV (the build)": (read_array, bgr_to_rgb),
+    "chunk lookups (session 17)": (_read_indexed, bgr_to_rgb),
     "h5py's filter + OpenCV": (_h5py_read, bgr_to_rgb),
     "h5py + numpy (session 15)": (_h5py_read, _numpy_flip),
 }
@@ -76,6 +94,26 @@ def measure(label: str, files: list[Path], rounds: int) -> None:
         print(f"  {name:32s} {s / n * 1000:7.1f} ms/episode  {mb / s:6.0f} MB/s  {s / base:5.2f}x the baseline")
 
 
+def chunk_index(work: Path, rounds: int) -> None:
+    import h5py
+
+    print(f"chunk index of a stack of one-frame chunks (ms, medians of {rounds} rounds)")
+    for n in (500, 2000, 8000):
+        path = work / f"chunks-{n}.h5"
+        with h5py.File(path, "w") as f:
+            ds = f.create_dataset("x", shape=(n, 8, 8), dtype="u1", chunks=(1, 8, 8), compression="gzip")
+            ds[...] = 1
+        with h5py.File(path, "r") as f:
+            times = {"walked once": [], "looked up per chunk": []}
+            for _ in range(rounds):
+                for name, fn in (("walked once", deflate._chunk_offsets), ("looked up per chunk", _indexed_offsets)):
+                    t0 = time.perf_counter()
+                    assert len(fn(f["x"])) == n
+                    times[name].append(time.perf_counter() - t0)
+        once, each = (statistics.median(times[k]) * 1000 for k in times)
+        print(f"  {n:5d} chunks: walked once {once:7.2f} ms, looked up per chunk {each:8.1f} ms ({each / once:5.0f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=6)
@@ -88,10 +126,11 @@ def main() -> None:
     try:
         simulate(work / "sim", episodes=args.episodes, seed=3, faults="none", image_size=args.image_size)
         measure(f"simulated, {args.image_size} px", sorted((work / "sim" / "raw").rglob("*.h5")), args.rounds)
+        if SHARED.is_dir():
+            measure("reference rig sample", sorted(SHARED.rglob("*.h5")), args.rounds)
+        chunk_index(work, args.rounds)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    if SHARED.is_dir():
-        measure("reference rig sample", sorted(SHARED.rglob("*.h5")), args.rounds)
 
 
 if __name__ == "__main__":

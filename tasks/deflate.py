@@ -144,6 +144,25 @@ def _gzip_only(ds: h5py.Dataset) -> bool:
         return plist.get_nfilters() == 1 and plist.get_filter(0)[0] == h5py.h5z.FILTER_DEFLATE
 
 
+def _chunk_offsets(ds: h5py.Dataset) -> list[tuple[int, ...]] | None:
+    """The offsets of the dataset's stored chunks, in index order (None: its chunk index cannot be read).
+
+    One walk of the chunk index (``H5Dchunk_iter``) instead of one ``get_chunk_info(i)`` per chunk,
+    each of which walks the index from its start again: 23 against 1 ms for the 1280 chunks of a
+    simulated 256 px episode's auto-chunked RGB and depth (``bench/bench_raw_read.py``).
+    """
+    offsets: list[tuple[int, ...]] = []
+    try:
+        with phil:
+            if hasattr(ds.id, "chunk_iter"):  # HDF5 >= 1.14 (h5py's wheels)
+                ds.id.chunk_iter(lambda info: offsets.append(tuple(info.chunk_offset)))
+            else:
+                offsets = [tuple(ds.id.get_chunk_info(i).chunk_offset) for i in range(ds.id.get_num_chunks())]
+    except (OSError, RuntimeError):
+        return None
+    return offsets
+
+
 def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     """The dataset read chunk by chunk (None when it is not gzip-only or a chunk does not inflate)."""
     if not _gzip_only(ds):
@@ -155,19 +174,19 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     # which pybind11 libraries such as Open3D refuse)
     dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
     size = math.prod(chunk) * dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
-    with phil:
-        n = ds.id.get_num_chunks()
+    offsets = _chunk_offsets(ds)
+    if offsets is None:  # a damaged chunk index: h5py's own read raises its error
+        return None
     grid = math.prod(-(-s // c) for s, c in zip(shape, chunk, strict=True))
     try:
-        out = np.empty(shape, dtype) if n == grid else np.full(shape, ds.fillvalue, dtype)
+        out = np.empty(shape, dtype) if len(offsets) == grid else np.full(shape, ds.fillvalue, dtype)
     except ValueError:  # larger than numpy can index
         return None
-    for i in range(n):
+    for offset in offsets:
+        if any(o >= s for o, s in zip(offset, shape, strict=True)):
+            return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
         try:
             with phil:
-                offset = ds.id.get_chunk_info(i).chunk_offset
-                if any(o >= s for o, s in zip(offset, shape, strict=True)):
-                    return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
                 mask, stored = ds.id.read_direct_chunk(offset)
         except (OSError, RuntimeError):  # a damaged chunk index: h5py's own read raises its error
             return None

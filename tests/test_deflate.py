@@ -138,6 +138,22 @@ def test_read_array_fills_unwritten_chunks_and_takes_unfiltered_ones_as_stored(t
         np.testing.assert_array_equal(read_array(f["x"]), expected)
 
 
+def test_the_chunk_index_is_walked_once_in_the_order_hdf5_numbers_the_chunks(tmp_path):
+    """``_chunk_offsets`` lists what ``get_chunk_info(i)`` gives for every i, unwritten chunks left out."""
+    from tasks.deflate import _chunk_offsets
+
+    with h5py.File(tmp_path / "s.h5", "w") as f:
+        ds = f.create_dataset("x", shape=(7, 5, 6), dtype="u1", chunks=(2, 3, 4), compression="gzip")  # edge chunks
+        ds[4:7, :, 2:] = 9  # chunk rows 2 and 3, columns 0 and 1: some chunks never written
+        ds[0, 4, 5] = 1
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        ds = f["x"]
+        lookups = [tuple(ds.id.get_chunk_info(i).chunk_offset) for i in range(ds.id.get_num_chunks())]
+        assert _chunk_offsets(ds) == lookups
+        written = [(0, 3, 4)] + [(t, r, c) for t in (4, 6) for r in (0, 3) for c in (0, 4)]
+        assert sorted(lookups) == written
+
+
 def test_read_array_reads_resized_datasets_as_h5py_does(tmp_path):
 
     data = np.arange(6 * 5 * 4, dtype=np.float32).reshape(6, 5, 4)
