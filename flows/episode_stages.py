@@ -59,7 +59,8 @@ from tasks.task_catalogue import load_catalogue, task_modalities_check
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
 
 Record = dict[str, Any]
-#: What one chain of stages shares in memory (the decoded raw episode, the aligned arrays): never cached.
+#: What one chain of stages shares in memory (the decoded raw episode until align has run, then the
+#: aligned arrays): never cached.
 Memo = dict[str, Any]
 #: The per-episode stages in order (by name: looked up on this module when run).
 STAGES = ("ingest", "validate", "align", "kinematics", "consistency", "language", "process")
@@ -311,12 +312,17 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
         except align_mod.AlignError as exc:
             return {}, {"error": str(exc)}
         attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
+        del raw
+        if memo is not None:  # no stage after this one reads raw: its frames go before the aligned ones are written
+            memo.pop("raw", None)
         write_aligned(d / "aligned.h5", aligned, attrs, export_sizes=sizes)
         if memo is not None:  # the later stages see what they would read back, without reading it
             memo["aligned"] = aligned_as_read(d / "aligned.h5", aligned)
         return {"aligned": "aligned.h5"}, {"steps": int(aligned.timestamps_ns.shape[0])}
 
     record, cached = run_cached(ctx.cache, Stage.ALIGN.value, key, compute)
+    if memo is not None:  # also when align came from cache (ingest or validate may have read raw)
+        memo.pop("raw", None)
     rec = _timed(rec, Stage.ALIGN, key, cached, t0)
     if "error" in record["info"]:
         return reject(rec, Check.TIMELINE, record["info"]["error"])

@@ -111,10 +111,18 @@ def nearest_before(sample_ns: np.ndarray, grid_ns: np.ndarray) -> np.ndarray:
 
 
 def _take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Rows ``arr[idx]`` with zeros where ``idx < 0`` (also works on an empty ``arr``)."""
-    out = np.zeros((idx.shape[0], *arr.shape[1:]), dtype=arr.dtype)  # (T, ...)
+    """Rows ``arr[idx]`` with zeros where ``idx < 0`` (also works on an empty ``arr``).
+
+    Gathered straight into the result: ``out[has] = arr[idx[has]]`` made a copy of every chosen
+    row first, a camera stream's aligned frames twice in memory at once.
+    """
+    out = np.empty((idx.shape[0], *arr.shape[1:]), dtype=arr.dtype)  # (T, ...)
     has = idx >= 0  # (T,) bool
-    out[has] = arr[idx[has]]
+    if not has.any():  # (also an empty arr)
+        out[...] = 0
+        return out
+    np.take(arr, np.where(has, idx, 0), axis=0, out=out)
+    out[~has] = 0
     return out
 
 
@@ -197,6 +205,18 @@ def _resample(
         staleness_ns=staleness,
         valid=has & (staleness <= limit_ns),  # (T,) bool
     )
+
+
+#: Depth frames scaled at a time: the float64 products of a whole stream were 4x its uint16 frames.
+METRES_FRAMES = 32
+
+
+def _metres(depth: np.ndarray, scale: float) -> np.ndarray:
+    """(T, H, W) depth units as float32 metres: each scaled in float64 then rounded once; a 0 (no return) stays 0."""
+    out = np.empty(depth.shape, np.float32)
+    for t in range(0, depth.shape[0], METRES_FRAMES):
+        out[t : t + METRES_FRAMES] = np.multiply(depth[t : t + METRES_FRAMES], scale, dtype=np.float64)
+    return out
 
 
 def _depth_scale(eid: str, name: str, stream: Stream, overrides: Mapping[str, float]) -> float | None:
@@ -286,9 +306,7 @@ def align(
             aligned = resample(stream, ts, data)
         scale = _depth_scale(eid, name, stream, scales)
         if scale is not None:
-            # Scale in float64 then round once to float32; a 0 (no return) stays exactly 0.
-            metres = (aligned.data.astype(np.float64) * scale).astype(np.float32)  # (T, H, W)
-            aligned = replace(aligned, data=metres)
+            aligned = replace(aligned, data=_metres(aligned.data, scale))
         observations[name] = aligned
 
     actions: dict[str, AlignedStream] = {}

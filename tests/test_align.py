@@ -320,6 +320,33 @@ def test_depth_scaled_to_float32_metres_with_calibration_override_and_images_kep
     np.testing.assert_array_equal(units, [[[0, 1000]], [[250, 4000]]])  # input untouched
 
 
+def test_depth_metres_scaled_in_slices_equal_one_float64_product_rounded_once():
+    """``_metres`` scales METRES_FRAMES frames at a time: bit for bit the whole stack's product, rounded once."""
+    from tasks.align import METRES_FRAMES, _metres
+
+    units = np.random.default_rng(3).integers(0, 2**16, size=(2 * METRES_FRAMES + 5, 3, 4), dtype=np.uint16)
+    units[0, 0, 0], units[-1, -1, -1] = 0, 2**16 - 1
+    for scale in (0.001, 0.000125, 1 / 3000):
+        got = _metres(units, scale)
+        assert got.dtype == np.float32 and got.shape == units.shape
+        whole = (units.astype(np.float64) * scale).astype(np.float32)
+        np.testing.assert_array_equal(got.view(np.uint32), whole.view(np.uint32))
+        assert got[0, 0, 0] == 0.0
+
+
+def test_take_gathers_rows_with_zeros_before_the_first_sample():
+    from tasks.align import _take
+
+    frames = np.arange(4 * 2 * 3, dtype=np.uint8).reshape(4, 2, 3)
+    got = _take(frames, np.array([-1, 0, 3, 3, 1, -1]))
+    none = np.zeros((2, 3))
+    np.testing.assert_array_equal(got, np.stack([none, frames[0], frames[3], frames[3], frames[1], none]))
+    assert got.dtype == np.uint8
+    np.testing.assert_array_equal(_take(np.zeros((0, 2)), np.array([-1, -1])), np.zeros((2, 2)))
+    with pytest.raises(IndexError):
+        _take(frames, np.array([0, 4]))  # a row past the stream is an error, not a zero
+
+
 def test_images_and_depth_are_not_kept_native():
     """Only streams with ndim <= 2 are kept at their native rate."""
     a = stream("a", ms(0, 100))
@@ -502,3 +529,24 @@ def test_frame_level_is_the_exports_only_for_a_stack_at_its_export_size():
     assert frame_level("rgb_wrist", (58, 100, 120, 3), sizes) == 4
     assert frame_level("rgb_side", (58, 256, 256, 3), sizes) == 1  # not a camera of the spec
     assert frame_level("rgb_primary", (1, 256, 256, 3), {}) == 1  # no export sizes given
+
+
+def test_the_raw_frames_leave_the_chain_once_align_has_run(reference_rig, tmp_path):
+    """Raw frames are needed by ingest, validate and align only: the chain's memo holds the aligned ones after."""
+    from conftest import TEST_PIPELINE
+    from flows import episode_stages
+    from flows.context import load_context
+
+    ctx = load_context(reference_rig / "raw", reference_rig / "calib", tmp_path / "out", TEST_PIPELINE)
+    raw = sorted((reference_rig / "raw").glob("sess-*/*.h5"))[0]
+    for computed in (True, False):  # align computed, then from cache (ingest and validate read raw again)
+        memo: dict = {}
+        rec = episode_stages.new_record(ctx.raw_root, raw)
+        for stage in ("ingest", "validate"):
+            rec = getattr(episode_stages, stage)(rec, ctx, memo)
+        assert "raw" in memo or not computed
+        memo.setdefault("raw", episode_stages._raw(rec, ctx, None))
+        rec = episode_stages.align(rec, ctx, memo)
+        assert rec["stages"]["align"]["cached"] is not computed
+        assert "raw" not in memo
+        assert ("aligned" in memo) is computed  # from cache: read back by the first stage that needs it
