@@ -146,13 +146,20 @@ def episode_pipeline(
         out["episode_id"] = meta["episode_id"] if "episode_id" in meta else tf.constant(split)
         for cam in dict.fromkeys(c for c, _, _ in sizes):
             H, W, _ = builder.info.features["steps"].feature["observation"][cam].shape
-            decoded = tf.map_fn(  # (F, H, W, 3): each framed step's PNG decoded once
-                lambda png: tf.io.decode_png(png, channels=3),
+            wanted = [(h, w) for c, h, w in sizes if c == cam]
+
+            def frame(png: tf.Tensor, H: int = H, W: int = W, wanted: list = wanted) -> tuple[tf.Tensor, ...]:
+                decoded = tf.ensure_shape(tf.io.decode_png(png, channels=3), (H, W, 3))  # once for every size
+                return tuple(decoded if (h, w) == (H, W) else resize_uint8(decoded, h, w) for h, w in wanted)
+
+            # frame by frame: a whole episode's float32 resizes at once took GBs for a long episode
+            frames = tf.map_fn(
+                frame,
                 tf.boolean_mask(obs[cam], framed),
-                fn_output_signature=tf.TensorSpec((H, W, 3), tf.uint8),
+                fn_output_signature=tuple(tf.TensorSpec((h, w, 3), tf.uint8) for h, w in wanted),
             )
-            for _, h, w in (x for x in sizes if x[0] == cam):
-                out[f"{cam}@{h}x{w}"] = decoded if (h, w) == (H, W) else resize_uint8(decoded, h, w)
+            for (h, w), resized in zip(wanted, frames, strict=True):
+                out[f"{cam}@{h}x{w}"] = resized
         return out
 
     return without_autotune(episodes.map(one).prefetch(2))

@@ -316,6 +316,28 @@ def test_rlds_pipelines_read_without_autotune(rlds_dir):
     assert len(episode_ids(builder, "train", take=3)) == 3
 
 
+def test_rlds_pipeline_frames_are_each_framed_png_decoded_and_resized_as_a_batch_would_be(rlds_dir):
+    """Frame by frame (less memory on long episodes): the bytes resizing all framed frames at once gives."""
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+
+    from tasks.verify import FRAME_STRIDE, frame_steps
+    from tasks.verify_rlds import episode_pipeline, resize_uint8
+
+    builder = tfds.builder_from_directory(str(rlds_dir))
+    H, W, _ = builder.info.features["steps"].feature["observation"]["rgb_primary"].shape
+    sizes = [("rgb_primary", H, W), ("rgb_primary", H - 8, W + 8), ("rgb_primary", 2 * H, 2 * W)]
+    got = next(iter(episode_pipeline(builder, "train", sizes, take=1)))
+    episode = next(iter(builder.as_dataset(split="train", shuffle_files=False).take(1)))
+    frames = tf.stack([s["observation"]["rgb_primary"] for s in episode["steps"]])  # (T, H, W, 3) every step
+    framed = frame_steps(int(frames.shape[0]), FRAME_STRIDE)
+    np.testing.assert_array_equal(got["framed"].numpy(), framed)
+    whole = tf.boolean_mask(frames, framed)  # (F, H, W, 3)
+    for cam, h, w in sizes:
+        expected = whole if (h, w) == (H, W) else resize_uint8(whole, h, w)
+        np.testing.assert_array_equal(got[f"{cam}@{h}x{w}"].numpy(), expected.numpy())
+
+
 def test_dataloader_workers_open_their_own_files(export, targets):
     res = verify_hdf5(export, targets, num_workers=2, batch_size=4)
     assert res["passed"]
