@@ -76,8 +76,8 @@ def decode_frame(data: bytes, encoding: Encoding) -> np.ndarray:
 
 
 def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) -> np.ndarray:
-    """Decode a (N,) array of PNG/JPEG byte blobs into (N, H, W, C) uint8."""
-    frames = []
+    """Decode a (N,) array of PNG/JPEG byte blobs into (N, H, W, C) uint8, each frame into its place in the stack."""
+    frames: np.ndarray | None = None
     for i, blob in enumerate(blobs):
         try:
             img = decode_frame(np.asarray(blob, dtype=np.uint8).tobytes(), encoding)
@@ -85,22 +85,39 @@ def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) 
             raise RawEpisodeError(
                 path, Check.READABLE, [f"{key}[{i}]: cannot decode {encoding.value} frame ({exc}); re-export it"]
             ) from exc
-        frames.append(img)
-    shapes = {f.shape for f in frames}
-    if len(shapes) > 1:
-        raise RawEpisodeError(path, Check.READABLE, [f"{key}: frames have different sizes {sorted(shapes)}"])
-    return np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+        if frames is None:
+            frames = np.empty((len(blobs), *img.shape), img.dtype)
+        elif img.shape != frames.shape[1:] or img.dtype != frames.dtype:
+            first, this = f"{tuple(frames.shape[1:])} {frames.dtype}", f"{img.shape} {img.dtype}"
+            raise RawEpisodeError(
+                path, Check.READABLE, [f"{key}: frames have different sizes: [0] is {first}, [{i}] is {this}"]
+            )
+        frames[i] = img
+    return frames if frames is not None else np.zeros((0, 0, 0, 3), np.uint8)
 
 
-def bgr_to_rgb(frames: np.ndarray) -> np.ndarray:
-    """(N, H, W, 3) BGR -> RGB, a new C-contiguous array: ``frames[..., ::-1]``'s values.
+#: Frames converted per OpenCV call by :func:`bgr_to_rgb` in place.
+BGR_FRAMES = 64
+
+
+def bgr_to_rgb(frames: np.ndarray, *, in_place: bool = False) -> np.ndarray:
+    """(N, H, W, 3) BGR -> RGB, a C-contiguous array: ``frames[..., ::-1]``'s values.
 
     uint8 frames go through OpenCV's ``cvtColor`` (one call over the stack seen as rows of pixels),
     ~4x numpy's copy of the reversed view (29 against 115 ms for the reference rig's 284 frames).
+    ``in_place``: the frames are the caller's own, converted where they are when they are a
+    writeable C-contiguous uint8 stack (the reader's), :data:`BGR_FRAMES` frames a call, since
+    OpenCV copies an input that is also its output: no second copy of a camera stream in memory
+    (a 60 s 256 px stream: 78 ms against 513 ms for the copy, most of it the new pages).
     """
     if frames.dtype != np.uint8 or frames.shape[-1] != 3 or frames.size == 0:
         return np.ascontiguousarray(frames[..., ::-1])
     rows = np.ascontiguousarray(frames).reshape(-1, frames.shape[-2], 3)
+    if in_place and frames.flags.c_contiguous and frames.flags.writeable:
+        step = BGR_FRAMES * int(np.prod(frames.shape[1:-2], dtype=np.int64))  # rows of pixels per call
+        for r in range(0, rows.shape[0], step):
+            cv2.cvtColor(rows[r : r + step], cv2.COLOR_BGR2RGB, dst=rows[r : r + step])
+        return frames
     return cv2.cvtColor(rows, cv2.COLOR_BGR2RGB).reshape(frames.shape)
 
 
@@ -241,7 +258,7 @@ def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> 
     if data.ndim == 4 and data.shape[-1] == 4:
         data = data[..., :3]  # PNG with alpha: the contract has no alpha channel
     if attrs.get("color_order", ColorOrder.RGB.value) == ColorOrder.BGR.value and data.ndim == 4:
-        data = bgr_to_rgb(data)  # OpenCV rigs write BGR; the pipeline is RGB everywhere
+        data = bgr_to_rgb(data, in_place=True)  # OpenCV rigs write BGR; the pipeline is RGB everywhere
     data = np.ascontiguousarray(data)
     return Stream(name=name, kind=kind, data=data, timestamps_ns=ts, device_timestamps_ns=dev, attrs=attrs)
 

@@ -534,6 +534,7 @@ def test_frame_level_is_the_exports_only_for_a_stack_at_its_export_size():
 def test_the_raw_frames_leave_the_chain_once_align_has_run(reference_rig, tmp_path):
     """Raw frames are needed by ingest, validate and align only: the chain's memo holds the aligned ones after."""
     from conftest import TEST_PIPELINE
+
     from flows import episode_stages
     from flows.context import load_context
 

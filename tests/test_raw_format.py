@@ -62,6 +62,37 @@ def test_bgr_to_rgb_reverses_the_channels_of_any_stack():
     np.testing.assert_array_equal(frames, rgba[..., :3])  # the input is left as it was
 
 
+def test_bgr_to_rgb_in_place_converts_the_readers_own_stack_where_it_is():
+    from tasks.raw_format import BGR_FRAMES, bgr_to_rgb
+
+    rgba = np.random.default_rng(4).integers(0, 255, (2 * BGR_FRAMES + 5, 7, 9, 4), dtype=np.uint8)
+    frames = rgba[..., :3].copy()
+    assert bgr_to_rgb(frames, in_place=True) is frames  # no second stack in memory
+    np.testing.assert_array_equal(frames, rgba[..., 2::-1])  # every slice converted, none twice
+    view = rgba[..., :3]  # not contiguous: a new array, the view untouched
+    out = bgr_to_rgb(view, in_place=True)
+    assert out is not view and out.flags.c_contiguous
+    np.testing.assert_array_equal(out, rgba[..., 2::-1])
+    np.testing.assert_array_equal(view, rgba[..., :3])
+
+
+def test_encoded_frames_of_different_sizes_are_refused_naming_the_stream_and_both_sizes(tmp_path: Path):
+    import imageio.v3 as iio
+
+    ep = _with_encoding(make_episode(), "png", "rgb")
+    path = tmp_path / "sess-1" / "ep-0001.h5"
+    write_raw_episode(path, ep)
+    with h5py.File(path, "r+") as f:
+        blobs = f["observations/rgb_primary/data"]
+        h, w = ep.observations["rgb_primary"].data.shape[1:3]
+        blobs[2] = np.frombuffer(iio.imwrite("<bytes>", np.zeros((h + 1, w, 3), np.uint8), extension=".png"), np.uint8)
+    with pytest.raises(RawEpisodeError) as err:
+        read_raw_episode(path)
+    sizes = f"[0] is ({h}, {w}, 3) uint8, [2] is ({h + 1}, {w}, 3) uint8"
+    assert f"/observations/rgb_primary/data: frames have different sizes: {sizes}" in str(err.value)
+    assert str(path) in str(err.value)
+
+
 def test_jpeg_decodes_close(tmp_path: Path):
     ep = make_episode()
     flat = np.zeros_like(ep.observations["rgb_primary"].data)
