@@ -4,10 +4,13 @@ A real rig's demonstration can last a minute or more (1,800 frames per camera at
 simulator's last a few seconds. This simulates one episode of ``--seconds`` (its motion slowed to
 fill them) at ``--image-size`` and runs every per-episode stage on it (:func:`flows.fanout.run_episode`,
 no Prefect), each run in a fresh process, printing the process's peak resident memory and time:
-- as the build runs them: the raw frames leave the chain's memo once align has run, camera frames
-  are gathered straight into the aligned stack, depth is scaled to metres a few frames at a time;
-- session 17's chain: raw kept to the end, each aligned stack gathered through a copy, each depth
-  stack scaled as one float64 product.
+- as the build runs them: a BGR stream turned RGB where it is and encoded frames decoded into
+  their place in the stack; align consumes the raw episode stream by stream, camera frames
+  gathered straight into the aligned stack, depth scaled to metres a few frames at a time; nothing
+  of raw kept after align;
+- session 17's chain: BGR turned RGB into a new stack, encoded frames decoded into a list then
+  stacked, raw kept to the end, each aligned stack gathered through a copy, each depth stack
+  scaled as one float64 product.
 Both give the same processed file (``tests/test_align.py`` pins the values). Alternates, two rounds
 each; never asserts.
 
@@ -40,17 +43,28 @@ def _old_metres(depth: np.ndarray, scale: float) -> np.ndarray:  # session 17: o
     return (depth.astype(np.float64) * scale).astype(np.float32)
 
 
+def _old_decode_frames(path, key, blobs, encoding):  # session 17: a list of frames, then stacked
+    from tasks.raw_format import decode_frame
+
+    frames = [decode_frame(np.asarray(b, dtype=np.uint8).tobytes(), encoding) for b in blobs]
+    return np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+
+
 def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
     """Every per-episode stage on the one raw episode: (peak RSS MB, seconds, status), in this fresh process."""
     import logging
 
     from flows import episode_stages, fanout
     from flows.context import load_context
-    from tasks import align
+    from tasks import align, raw_format
     from tasks.paths import DEFAULT_PIPELINE
 
     if variant == "session 17":
         align._take, align._metres = _old_take, _old_metres
+        bgr_to_rgb, aligned_from = raw_format.bgr_to_rgb, align.align
+        raw_format.bgr_to_rgb = lambda frames, in_place=False: bgr_to_rgb(frames)
+        raw_format._decode_frames = _old_decode_frames
+        align.align = lambda *a, consume=False, **k: aligned_from(*a, **k)
         real_align = episode_stages.align
 
         def keeping_raw(rec, ctx, memo=None):

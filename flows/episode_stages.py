@@ -299,22 +299,23 @@ def align(rec: Record, ctx: BuildContext, memo: Memo | None = None) -> Record:
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
         raw = _raw(rec, ctx, memo)
+        if memo is not None:  # no stage after this one reads raw: align consumes it, stream by stream
+            memo.pop("raw", None)
+        attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
         try:
             aligned = align_mod.align(
-                raw,
+                raw,  # this chain's own now (or read for this call): its frames go as their aligned ones come
                 cal["clock_offsets"],
                 control_hz=ctx.cfg.alignment.control_hz,
                 required=ctx.spec.required,
                 max_staleness_periods=ctx.cfg.alignment.max_staleness_periods,
                 depth_scales=cal["depth_scales"],
                 ft_zero_offset=cal["ft_zero_offset"],
+                consume=True,
             )
         except align_mod.AlignError as exc:
             return {}, {"error": str(exc)}
-        attrs = {n: s.attrs for n, s in (*raw.observations.items(), *raw.actions.items())}
         del raw
-        if memo is not None:  # no stage after this one reads raw: its frames go before the aligned ones are written
-            memo.pop("raw", None)
         write_aligned(d / "aligned.h5", aligned, attrs, export_sizes=sizes)
         if memo is not None:  # the later stages see what they would read back, without reading it
             memo["aligned"] = aligned_as_read(d / "aligned.h5", aligned)

@@ -253,6 +253,7 @@ def align(
     max_staleness_periods: float,
     depth_scales: Mapping[str, float] | None = None,
     ft_zero_offset: Sequence[float] | None = None,
+    consume: bool = False,
 ) -> AlignedEpisode:
     """Resample every observation and action stream onto the control timeline.
 
@@ -263,13 +264,16 @@ def align(
     and non-image observations (``ndim <= 2``) are also kept whole in ``native``.
 
     Args:
-        raw: The episode; never modified.
+        raw: The episode; never modified, unless ``consume``.
         clock_offsets: Stream name -> ns added to device stamps (absent = 0).
         control_hz: Control rate of the timeline.
         required: Observation streams that define the timeline.
         max_staleness_periods: A sample older than this many native periods is invalid.
         depth_scales: Calibrated metres-per-unit by depth stream; wins over the file's attr.
         ft_zero_offset: Six values subtracted from raw force-torque readings.
+        consume: the caller gives ``raw`` up: each camera and depth stream is taken out of
+            ``raw.observations`` once it is aligned, so a long episode's raw frames (if nothing
+            else holds them) go as its aligned ones come, instead of all of both at once.
 
     Returns:
         The aligned episode (all arrays new).
@@ -291,12 +295,17 @@ def align(
     observations: dict[str, AlignedStream] = {}
     native: dict[str, NativeStream] = {}
     ft_mean = ft_max_norm = None
-    for name, stream in raw.observations.items():
+    for name in list(raw.observations):
+        stream = raw.observations[name]
+        scale = _depth_scale(eid, name, stream, scales)
         ts, order = _clean(eid, name, stream, clock_offsets.get(name, 0))
         if stream.data.ndim > 2 and name != FT_STREAM:
             # Images and depth: gather only the T chosen frames; a cleaned copy of the whole
             # stream would double the episode's memory for nothing.
             aligned = resample(stream, ts, stream.data, order)
+            if consume:
+                del raw.observations[name]
+            del stream
         else:
             data = stream.data[order]  # (N, ...) cleaned copy
             if name == FT_STREAM:
@@ -304,7 +313,6 @@ def align(
                 ft_mean, ft_max_norm = window_stats(ts, data, grid, control_period)
             native[name] = NativeStream(data=data, timestamps_ns=ts)
             aligned = resample(stream, ts, data)
-        scale = _depth_scale(eid, name, stream, scales)
         if scale is not None:
             aligned = replace(aligned, data=_metres(aligned.data, scale))
         observations[name] = aligned

@@ -551,3 +551,22 @@ def test_the_raw_frames_leave_the_chain_once_align_has_run(reference_rig, tmp_pa
         assert rec["stages"]["align"]["cached"] is not computed
         assert "raw" not in memo
         assert ("aligned" in memo) is computed  # from cache: read back by the first stage that needs it
+
+
+def test_consume_takes_each_camera_stream_out_once_aligned_and_aligns_the_same():
+    """``consume=True``: the same aligned episode; raw keeps only its streams of ndim <= 2 (and the actions)."""
+    a = stream("a", ms(0, 100, 200))
+    units = np.array([[[0, 1000]], [[250, 4000]]], dtype=np.uint16)
+    depth = stream("depth_primary", ms(100, 200), data=units, depth_scale=0.001)
+    rgb = stream("rgb_primary", ms(100, 200), data=np.arange(6, dtype=np.uint8).reshape(2, 1, 1, 3))
+    kept = run(a, depth, rgb)
+    ep = episode(a, depth, rgb)
+    consumed = align(ep, {}, control_hz=10, required=("a",), max_staleness_periods=2.0, consume=True)
+    assert list(ep.observations) == ["a"]
+    assert consumed.observations.keys() == kept.observations.keys()
+    for name, s in kept.observations.items():
+        np.testing.assert_array_equal(consumed.observations[name].data, s.data)
+        np.testing.assert_array_equal(consumed.observations[name].valid, s.valid)
+    untouched = episode(a, depth, rgb)
+    align(untouched, {}, control_hz=10, required=("a",), max_staleness_periods=2.0)
+    assert list(untouched.observations) == ["a", "depth_primary", "rgb_primary"]
