@@ -5,13 +5,14 @@ simulator's last a few seconds. This simulates one episode of ``--seconds`` (its
 fill them) at ``--image-size`` and runs every per-episode stage on it (:func:`flows.fanout.run_episode`,
 no Prefect), each run in a fresh process, printing the process's peak resident memory and time:
 - as the build runs them: a BGR stream turned RGB where it is and encoded frames decoded into
-  their place in the stack; align consumes the raw episode stream by stream, camera frames
-  gathered straight into the aligned stack, depth scaled to metres a few frames at a time; nothing
-  of raw kept after align;
+  their place in the stack; depth completion counted a slice of frames at a time; align consumes
+  the raw episode stream by stream, camera frames gathered straight into the aligned stack, depth
+  scaled to metres a few frames at a time; nothing of raw kept after align;
 - session 17's chain: BGR turned RGB into a new stack, encoded frames decoded into a list then
-  stacked, raw kept to the end, each aligned stack gathered through a copy, each depth stack
-  scaled as one float64 product.
-Both give the same processed file (``tests/test_align.py`` pins the values). Alternates, two rounds
+  stacked, depth completion counted over the whole stack, raw kept to the end, each aligned stack
+  gathered through a copy, each depth stack scaled as one float64 product.
+Both give the same processed file (``tests/test_align.py``, ``tests/test_validate.py`` and
+``tests/test_raw_format.py`` pin the values). Alternates, two rounds
 each; never asserts.
 
 Run: .venv/bin/python bench/bench_episode_memory.py [--seconds 60] [--image-size 256]
@@ -56,11 +57,12 @@ def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
 
     from flows import episode_stages, fanout
     from flows.context import load_context
-    from tasks import align, raw_format
+    from tasks import align, raw_format, validate
     from tasks.paths import DEFAULT_PIPELINE
 
     if variant == "session 17":
         align._take, align._metres = _old_take, _old_metres
+        validate.COUNT_FRAMES = 2**62  # the whole stack in one count
         bgr_to_rgb, aligned_from = raw_format.bgr_to_rgb, align.align
         raw_format.bgr_to_rgb = lambda frames, in_place=False: bgr_to_rgb(frames)
         raw_format._decode_frames = _old_decode_frames

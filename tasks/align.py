@@ -114,14 +114,18 @@ def _take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Rows ``arr[idx]`` with zeros where ``idx < 0`` (also works on an empty ``arr``).
 
     Gathered straight into the result: ``out[has] = arr[idx[has]]`` made a copy of every chosen
-    row first, a camera stream's aligned frames twice in memory at once.
+    row first, a camera stream's aligned frames twice in memory at once (and ``np.take``'s
+    ``out`` is buffered unless its ``mode`` is ``clip``, so the bounds are checked here).
     """
     out = np.empty((idx.shape[0], *arr.shape[1:]), dtype=arr.dtype)  # (T, ...)
     has = idx >= 0  # (T,) bool
     if not has.any():  # (also an empty arr)
         out[...] = 0
         return out
-    np.take(arr, np.where(has, idx, 0), axis=0, out=out)
+    rows = np.where(has, idx, 0)  # (T,)
+    if int(rows.max()) >= arr.shape[0]:
+        raise IndexError(f"row {int(rows.max())} of a stream of {arr.shape[0]}")
+    np.take(arr, rows, axis=0, out=out, mode="clip")
     out[~has] = 0
     return out
 

@@ -262,6 +262,10 @@ def check_ft_saturation(raw: RawEpisode, cfg: ValidationConfig, ft_range: Sequen
     return CheckOutcome(result(False, fraction, detail), metrics)
 
 
+#: Depth frames counted at a time by :func:`depth_completion`.
+COUNT_FRAMES = 64
+
+
 def depth_completion(raw: RawEpisode, spec: ModalitySpec) -> dict[str, np.ndarray]:
     """Per depth stream, the fraction of pixels with a return (non-zero) in each frame.
 
@@ -277,7 +281,11 @@ def depth_completion(raw: RawEpisode, spec: ModalitySpec) -> dict[str, np.ndarra
             out[name] = np.zeros(0, dtype=np.float64)  # (0,) reshape(0, -1) cannot infer a width
             continue
         flat = stream.data.reshape(len(stream), -1)  # (N, H*W)
-        out[name] = np.count_nonzero(flat, axis=1).astype(np.float64) / max(flat.shape[1], 1)  # (N,)
+        # a slice of frames at a time: count_nonzero along an axis makes a bool copy of what it counts
+        counts = np.concatenate(
+            [np.count_nonzero(flat[t : t + COUNT_FRAMES], axis=1) for t in range(0, len(flat), COUNT_FRAMES)]
+        )
+        out[name] = counts.astype(np.float64) / max(flat.shape[1], 1)  # (N,)
     return out
 
 

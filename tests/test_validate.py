@@ -697,6 +697,19 @@ def test_depth_completion_per_frame_and_summary():
     assert set(depth_completion(make_episode(depth_primary=None), SPEC)) == set()
 
 
+def test_depth_completion_counted_in_slices_of_frames_is_the_whole_stack_count():
+    from tasks.validate import COUNT_FRAMES
+
+    n = 2 * COUNT_FRAMES + 3
+    data = np.random.default_rng(5).integers(0, 3, size=(n, 4, 5), dtype=np.uint16)  # ~1/3 of pixels 0
+    data[COUNT_FRAMES] = 0
+    stamps = np.arange(n, dtype=np.int64) * 33_000_000
+    depth = dataclasses.replace(stream_of("depth_primary"), data=data, timestamps_ns=stamps)
+    completion = depth_completion(make_episode(depth_primary=depth), SPEC)["depth_primary"]
+    np.testing.assert_array_equal(completion, (data != 0).sum(axis=(1, 2)) / 20.0)
+    assert completion[COUNT_FRAMES] == 0.0
+
+
 def test_timeline_of_exactly_the_minimum_passes():
     """A common span of exactly ``min_duration_s`` is long enough."""
     gripper = stream_of("gripper_width")
