@@ -153,11 +153,8 @@ def _chunk_offsets(ds: h5py.Dataset) -> list[tuple[int, ...]] | None:
     """
     offsets: list[tuple[int, ...]] = []
     try:
-        with phil:
-            if hasattr(ds.id, "chunk_iter"):  # HDF5 >= 1.14 (h5py's wheels)
-                ds.id.chunk_iter(lambda info: offsets.append(tuple(info.chunk_offset)))
-            else:
-                offsets = [tuple(ds.id.get_chunk_info(i).chunk_offset) for i in range(ds.id.get_num_chunks())]
+        with phil:  # chunk_iter: HDF5 >= 1.12.3, which the pinned h5py's wheels bundle
+            ds.id.chunk_iter(lambda info: offsets.append(tuple(info.chunk_offset)))
     except (OSError, RuntimeError):
         return None
     return offsets
