@@ -23,12 +23,11 @@ from tasks import export_hdf5 as export_mod
 from tasks import stats as stats_mod
 from tasks.atomic import write_json_atomic
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import Deflated
+from tasks.deflate import FrameStreams
 from tasks.modality_spec import ModalitySpec
 from tasks.parallel import bounded_map, in_subprocess
 from tasks.rlds import STAGE_VERSION as RLDS_STAGE_VERSION
-from tasks.rlds.episode import export_frames, read_episode
-from tasks.rlds.tfrecord import write_record_file
+from tasks.rlds.episode import export_frames
 from tasks.vocab import ModalityKind, Split, Stage
 
 PARTIALS = "stats_partials.json"
@@ -69,8 +68,8 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
     cache = StageCache(Path(job["cache_root"]))
     rlds = job.get("rlds")
     want = rlds is not None and cache.lookup(Stage.EXPORT_RLDS_EPISODE.value, rlds["key"]) is None
-    frames: dict[str, list[Any]] = {}
-    deflated = Deflated(job["gzip_level"]) if want else None  # each depth frame deflated once, for both exports
+    frames: dict[str, list[Any]] = {}  # each camera's PNGs, encoded as the HDF5 file is written
+    depth = FrameStreams(job["gzip_level"]) if want else None  # each depth frame deflated once, for both exports
     encoding = [0.0]  # seconds spent on the record's frames inside the HDF5 writer (PNG encoding)
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
@@ -80,11 +79,9 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
             if present:  # a masked-out modality is zeros: no statistics
                 key, partial = episode_partials(name, array, spec, job["stats"])
                 partials[key] = partial
-            if want:
+            if want and name in rlds["spec"].camera_names:
                 t = time.perf_counter()
-                values = export_frames(name, array, rlds["spec"], rlds["png_level"])
-                if values is not None:
-                    frames[name] = values
+                frames[name] = export_frames(name, array, rlds["spec"], rlds["png_level"])
                 encoding[0] += time.perf_counter() - t
 
         export_mod.write_export_episode(
@@ -95,7 +92,7 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
             extra_metadata=job["extra"],
             gzip_level=job["gzip_level"],
             on_array=see,
-            deflated=deflated,
+            depth_streams=depth,
         )
         write_json_atomic(d / PARTIALS, {"episode_id": eid, "partials": partials}, indent=None)
         return {"episode": f"{eid}.h5", "partials": PARTIALS}, {}
@@ -106,29 +103,28 @@ def export_one(job: dict[str, Any]) -> dict[str, Any]:
     record_cached = True
     if rlds is not None:
         path = cache.dir(Stage.EXPORT_HDF5.value, job["key"]) / f"{eid}.h5"
-        write = _record_writer(path, rlds, frames, deflated)
+        write = _record_writer(path, rlds, frames, depth)
         _, record_cached = run_cached(cache, Stage.EXPORT_RLDS_EPISODE.value, rlds["key"], write)
     seconds = {"hdf5_seconds": t1 - t0 - encoding[0], "record_seconds": time.perf_counter() - t1 + encoding[0]}
     return {"hdf5_cached": hdf5_cached, "record_cached": record_cached, **seconds}
 
 
 def _record_writer(
-    path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]], deflated: Deflated | None = None
+    path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]], depth: FrameStreams | None = None
 ) -> Any:
     """The ``compute`` of one ``export_rlds_episode`` entry: the episode's serialized RLDS example, framed.
 
-    TFDS's feature connectors and example serializer, and TFRecord framing of our own
-    (:mod:`tasks.rlds.tfrecord`): tensorflow is not loaded. ``deflated`` holds the depth frames'
-    zlib streams the HDF5 writer made (the record's depth tensors are the same streams).
+    Written piece by piece (:class:`tasks.rlds.record.RecordWriter`: TFDS's bytes, tensorflow not
+    loaded) from the PNGs in ``frames`` and the depth chunks in ``depth`` that the HDF5 writer made;
+    what they lack (an HDF5 entry that came from cache) is read from ``path``.
     """
 
     def compute(d: Path) -> tuple[dict[str, str], dict[str, Any]]:
-        from tasks.rlds.builder import EpisodeSerializer
+        from tasks.rlds.record import RecordWriter
 
-        _, example = read_episode(path, rlds["spec"], rlds["png_level"], frames=frames or None)
-        data = EpisodeSerializer(rlds["spec"], rlds["zlib_level"])(example, deflated)
-        write_record_file(d / RLDS_RECORD, data)
-        return {"record": RLDS_RECORD}, {"bytes": len(data)}
+        writer = RecordWriter(rlds["spec"], rlds["png_level"], rlds["zlib_level"])
+        size = writer.write(d / RLDS_RECORD, path, frames or None, depth)
+        return {"record": RLDS_RECORD}, {"bytes": size}
 
     return compute
 

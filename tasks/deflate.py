@@ -8,16 +8,10 @@ all read. Its output for given bytes and level is fixed by the pinned release.
 
 The HDF5 export writes each depth frame as one gzip chunk (HDF5's deflate filter stores a zlib
 stream of the chunk's bytes); the RLDS export stores the same frame as a ZLIB-encoded TFDS tensor
-(a zlib stream of the same bytes). At the same level the two streams are the same bytes, so
-the HDF5 writer deflates each frame once (:meth:`Deflated.add`, written with
-``write_direct_chunk``) and the RLDS serializer takes the stream from here
-(:meth:`Deflated.compress`) instead of compressing the frame again.
-
-A stream is looked up by the very bytes it compresses, so a hit is always
-``compress(data, level)``: whatever reaches :meth:`compress`, the result is the one
-compressing would give. Nothing here depends on which frames were added. :meth:`keep` takes a
-stream made earlier (a processed file's chunk, written by :func:`write_frames` at the same level):
-the same bytes, made by the same call.
+(a zlib stream of the same bytes). So the HDF5 writer deflates each frame once (or copies a
+processed file's chunk made at the same level), writes it with ``write_direct_chunk`` and keeps
+it in a :class:`FrameStreams`, in frame order; the RLDS record takes those very streams
+(:mod:`tasks.rlds.record`) instead of compressing the frames again.
 
 :func:`write_frames` is the one writer of per-frame gzip chunks (processed camera stacks and the
 HDF5 export's), so that a chunk is always ``compress(frame, level)``.
@@ -26,6 +20,7 @@ HDF5 export's), so that a chunk is always ``compress(frame, level)``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import deflate as libdeflate
 import h5py
@@ -54,33 +49,21 @@ def decompress(stream: bytes, size: int) -> bytes:
     return data
 
 
-class Deflated:
-    """zlib streams at one level, by the bytes they compress."""
+@dataclass
+class FrameStreams:
+    """Each frame's zlib stream at one ``level``, in frame order, per frame stack (by modality name)."""
 
-    def __init__(self, level: int) -> None:
-        if not 0 <= int(level) <= 9:
-            raise ValueError(f"zlib level must be 0..9, got {level}")
-        self.level = int(level)
-        self._streams: dict[bytes, bytes] = {}
+    level: int
+    streams: dict[str, list[bytes]] = field(default_factory=dict)
 
-    def add(self, data: bytes) -> bytes:
-        """Compress ``data`` and keep the stream for a later :meth:`compress` of the same bytes."""
-        stream = self._streams.get(data)
-        if stream is None:
-            stream = self._streams[data] = compress(data, self.level)
-        return stream
+    def __post_init__(self) -> None:
+        if not 0 <= int(self.level) <= 9:
+            raise ValueError(f"zlib level must be 0..9, got {self.level}")
 
-    def keep(self, data: bytes, stream: bytes) -> None:
-        """Keep ``stream``, made by ``compress(data, level)`` earlier (a chunk :func:`write_frames` wrote)."""
-        self._streams[data] = stream
-
-    def compress(self, data: bytes) -> bytes:
-        """``compress(data, level)``: the stream kept for these bytes, else compressed now (not kept)."""
-        stream = self._streams.get(data)
-        return compress(data, self.level) if stream is None else stream
-
-    def __len__(self) -> int:
-        return len(self._streams)
+    def stack(self, name: str) -> list[bytes]:
+        """The (new, empty) list that ``name``'s streams are appended to as its frames are written."""
+        self.streams[name] = []
+        return self.streams[name]
 
 
 def create_frames(group: h5py.Group, name: str, shape: tuple[int, ...], dtype: np.dtype, level: int) -> h5py.Dataset:
@@ -91,17 +74,18 @@ def create_frames(group: h5py.Group, name: str, shape: tuple[int, ...], dtype: n
     )  # fmt: skip
 
 
-def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: Deflated | None = None) -> None:
+def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: list[bytes] | None = None) -> None:
     """Each frame as one gzip chunk deflated here: what HDF5's deflate filter stores, a zlib stream of its bytes.
 
-    ``ds`` is a stack made by :func:`create_frames` at ``level``; the streams are kept in ``keep``
+    ``ds`` is a stack made by :func:`create_frames` at ``level``; each stream is appended to ``keep``
     when given (the RLDS record of the same frames takes them from there).
     """
     frames = np.ascontiguousarray(frames, dtype=frames.dtype.newbyteorder("<"))
     for t in range(frames.shape[0]):
-        data = frames[t].tobytes()
-        stream = compress(data, level) if keep is None else keep.add(data)
+        stream = compress(frames[t].tobytes(), level)
         put_chunk(ds, t, stream)
+        if keep is not None:
+            keep.append(stream)
 
 
 # put_chunk/get_chunk take h5py's global lock themselves: h5py 3.14 (the newest tensorflow 2.21 allows)

@@ -20,7 +20,7 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import Deflated, create_frames, decompress, get_chunk, put_chunk, read_array, write_frames
+from tasks.deflate import FrameStreams, create_frames, decompress, get_chunk, put_chunk, read_array, write_frames
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
@@ -93,20 +93,20 @@ def write_export_episode(
     extra_metadata: dict[str, Any],
     gzip_level: int,
     on_array: Callable[[str, np.ndarray, bool], None] | None = None,
-    deflated: Deflated | None = None,
+    depth_streams: FrameStreams | None = None,
 ) -> None:
     """Write one export episode from its processed file, atomically.
 
     ``on_array(name, array, present)`` sees every numeric array as written (each observation
     modality, ``state``, ``actions``, ``action_joint``), e.g. for normalization statistics.
     Depth frames are deflated here (one gzip chunk each, written as it is) and kept in
-    ``deflated`` when given (its level must be ``gzip_level``): the RLDS record of the same
-    frames reuses those streams (:mod:`tasks.deflate`).
+    ``depth_streams`` when given, in frame order (its level must be ``gzip_level``): the RLDS
+    record of the same frames reuses those streams (:mod:`tasks.rlds.record`).
     """
     see = on_array or (lambda name, array, present: None)
     comp = {"compression": "gzip", "compression_opts": gzip_level}
-    if deflated is not None and deflated.level != gzip_level:
-        raise ValueError(f"deflated streams at level {deflated.level}, the export's gzip level is {gzip_level}")
+    if depth_streams is not None and depth_streams.level != gzip_level:
+        raise ValueError(f"depth streams at level {depth_streams.level}, the export's gzip level is {gzip_level}")
     with h5py.File(processed, "r") as src, atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         T = int(src["timestamps_ns"].shape[0])
         f.attrs["format"] = EXPORT_FORMAT
@@ -121,9 +121,10 @@ def write_export_episode(
                 continue  # no episode of the dataset has it: nothing to zero-fill against
             shape, dtype = (T, *shapes[m.name]), _dtype(m.kind, m.dtype)
             framed = len(shape) >= 3 and T > 0  # one frame per chunk
+            keep = depth_streams.stack(m.name) if depth_streams is not None and m.kind == ModalityKind.DEPTH else None
             if present and framed and _copyable(src[key], shape, dtype, gzip_level):
                 ds = create_frames(obs, m.name, shape, dtype, gzip_level)
-                data = _copy_frames(src[key], ds, deflated if m.kind == ModalityKind.DEPTH else None)
+                data = _copy_frames(src[key], ds, keep)
             else:
                 if present:
                     data = resize_frames(read_array(src[key]), m.export_size, depth=m.kind == ModalityKind.DEPTH)
@@ -134,7 +135,7 @@ def write_export_episode(
                     raise ValueError(f"{processed.name}: {m.name} exports as {data.shape}, the dataset as {shape}")
                 if framed:
                     ds = create_frames(obs, m.name, shape, dtype, gzip_level)
-                    write_frames(ds, data, gzip_level, deflated if m.kind == ModalityKind.DEPTH else None)
+                    write_frames(ds, data, gzip_level, keep)
                 else:
                     ds = obs.create_dataset(m.name, data=data, **comp)
             see(m.name, data, present)
@@ -173,10 +174,10 @@ def _copyable(src: h5py.Dataset, shape: tuple[int, ...], dtype: np.dtype, level:
     )
 
 
-def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) -> np.ndarray:
+def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: list[bytes] | None) -> np.ndarray:
     """Copy ``src``'s gzip chunks into ``dst`` as they are; returns the frames, inflated from those chunks.
 
-    ``keep`` gets each chunk as the stream of its frame (the RLDS record's depth tensors). The
+    ``keep`` gets each chunk appended, in frame order (the RLDS record's depth tensors). The
     processed stacks are written by :func:`tasks.deflate.write_frames`, so every chunk is deflated.
     """
     frames = np.empty(src.shape, src.dtype)
@@ -191,7 +192,7 @@ def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: Deflated | None) ->
             raise ValueError(f"{where} is not one frame: {exc}; rebuild the episode") from None
         frames[t] = np.frombuffer(data, src.dtype).reshape(src.shape[1:])
         if keep is not None:
-            keep.keep(data, chunk)
+            keep.append(chunk)
         put_chunk(dst, t, chunk)
     return frames
 

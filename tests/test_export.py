@@ -356,10 +356,16 @@ def test_frames_not_at_the_export_size_are_stored_at_gzip_1_and_deflated_by_the_
 def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: Path, tmp_path: Path, monkeypatch):
     """The reference rig records at the export's sizes (256x256, wrist 128x128): the processed file's camera
     and depth chunks are ``tasks.deflate.compress(frame, 4)`` and go into the export as they are, no frame deflated
-    again; the RLDS record's depth streams are those chunks. At another gzip level every frame is deflated."""
+    again; the RLDS record's depth streams are those chunks, in frame order, and its bytes are TFDS's serializer's
+    with no depth frame deflated for it. At another gzip level every frame is deflated."""
     import tasks.deflate
-    from tasks.deflate import Deflated
+    import tasks.rlds.record
+    from tasks.deflate import FrameStreams
     from tasks.export_hdf5 import dataset_shapes, write_export_episode
+    from tasks.rlds.builder import EpisodeSerializer
+    from tasks.rlds.episode import read_episode
+    from tasks.rlds.record import RecordWriter
+    from tasks.rlds.spec import spec_from_export
 
     processed = _processed_reference_episode(reference_rig, tmp_path / "out")
     cams = ("rgb_primary", "rgb_wrist", "depth_primary")
@@ -380,11 +386,15 @@ def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: 
         return real(data, level)
 
     monkeypatch.setattr(tasks.deflate, "compress", counting)
+    monkeypatch.setattr(tasks.rlds.record, "compress", counting)
+    extra = {"calibration_id": "reference-rig", "calibration_revision": 1, "urdf_sha256": "ab" * 32}
+    keep4 = FrameStreams(4)
     for level, copied in ((4, True), (5, False)):
         deflated_frames.clear()
-        keep = Deflated(level)
-        out = tmp_path / f"export-{level}.h5"
-        write_export_episode(out, processed, SPEC, shapes, extra_metadata={}, gzip_level=level, deflated=keep)
+        keep = FrameStreams(level)
+        out = tmp_path / f"export-{level}" / "hdf5" / "train" / processed.name
+        out.parent.mkdir(parents=True)
+        write_export_episode(out, processed, SPEC, shapes, extra_metadata=extra, gzip_level=level, depth_streams=keep)
         T = frames["rgb_primary"].shape[0]
         assert deflated_frames == ([] if copied else [level] * (3 * T))
         with h5py.File(out, "r") as x:
@@ -394,10 +404,18 @@ def test_frames_at_the_export_size_are_copied_not_deflated_again(reference_rig: 
                 np.testing.assert_array_equal(ds[()], frames[c].astype(ds.dtype))
                 want = stored[c] if copied else [real(f.tobytes(), level) for f in frames[c]]
                 assert _chunks(ds) == want, c
-        assert len(keep) == T  # the depth frames' streams, for the RLDS record
-        assert [keep.compress(f.tobytes()) for f in frames["depth_primary"]] == (
-            stored["depth_primary"] if copied else [real(f.tobytes(), level) for f in frames["depth_primary"]]
-        )
+        depth = frames["depth_primary"]
+        depth_chunks = stored["depth_primary"] if copied else [real(f.tobytes(), level) for f in depth]
+        assert list(keep.streams) == ["depth_primary"] and keep.streams["depth_primary"] == depth_chunks
+        spec = spec_from_export(out.parents[2], name="reference_rig", version="0.1.0")
+        deflated_frames.clear()
+        writer = RecordWriter(spec, 3, level)
+        record = writer.serialize(out, depth=keep)  # the streams handed over
+        assert writer.serialize(out) == record  # read from the file: its chunks as stored
+        assert deflated_frames == []  # no depth frame deflated for the record
+        assert record == EpisodeSerializer(spec, level)(read_episode(out, spec, 3)[1])
+    with pytest.raises(ValueError, match="depth streams at level 4, the export's gzip level is 5"):
+        write_export_episode(out, processed, SPEC, shapes, extra_metadata=extra, gzip_level=5, depth_streams=keep4)
 
 
 @pytest.mark.parametrize("bad", ["cut short", "two frames"])

@@ -22,7 +22,7 @@ import pytest  # noqa: E402
 import tensorflow_datasets as tfds  # noqa: E402
 from tensorflow_datasets.core.utils import gcs_utils  # noqa: E402
 
-from tasks.deflate import Deflated  # noqa: E402
+from tasks.deflate import FrameStreams  # noqa: E402
 from tasks.resize import resize_depth  # noqa: E402
 from tasks.rlds.builder import (  # noqa: E402
     assemble,
@@ -566,49 +566,75 @@ def test_tfrecord_framing_is_tensorflows(tmp_path):
             read_records(bad)
 
 
-def test_records_from_frames_in_memory_equal_records_read_back(export, built):
-    """The export writer's records (frames handed over from memory, PNG-encoded once) are byte for byte the
-    records of its file read back, for every episode, resized or not; a frame count off the file's fails."""
-    from tasks.rlds.builder import EpisodeSerializer
-    from tasks.rlds.episode import export_frames
-
-    root, _ = export
-    sizes = {"rgb_primary": (64, 64), "rgb_wrist": (32, 32), "depth_primary": (64, 64)}
-    for spec in (built["spec"], spec_from_export(root, sizes, name="databuild_native", version="0.1.0")):
-        serialize = EpisodeSerializer(spec, zlib_level=3)
-        for paths in episode_files(root).values():
-            for path in paths:
-                with h5py.File(path, "r") as f:
-                    arrays = {n: f["observations"][n][()] for n in (*spec.camera_names, *spec.depth_names)}
-                frames = {n: export_frames(n, a, spec, 3) for n, a in arrays.items()}
-                assert all(isinstance(v, bytes) for v in frames["rgb_primary"])
-                assert export_frames("joint_positions", arrays["rgb_primary"], spec, 3) is None
-                eid, from_memory = read_episode(path, spec, 3, frames=frames)
-                assert eid == path.stem
-                record = serialize(from_memory)
-                assert record == serialize(read_episode(path, spec, 3)[1])
-                deflated = Deflated(3)  # the HDF5 writer's streams of the file's depth frames
-                for frame in arrays["depth_primary"]:
-                    deflated.add(np.ascontiguousarray(frame, "<f4").tobytes())
-                assert serialize(from_memory, deflated) == record
-    with pytest.raises(ValueError, match="frame count other than T"):
-        read_episode(path, spec, 3, frames={**frames, "rgb_primary": frames["rgb_primary"][:-1]})
-    with pytest.raises(ValueError, match="level 4, the serializer's zlib level is 3"):
-        serialize(from_memory, Deflated(4))
-
-
-def test_deflated_streams_are_what_compressing_gives():
-    """A kept stream is returned for the same bytes; other bytes are compressed (and not kept); the level is checked."""
+def _streams(depth: list[np.ndarray], level: int) -> FrameStreams:
+    """The HDF5 writer's streams of ``depth``'s frames at ``level``."""
     from tasks.deflate import compress
 
-    rng = np.random.default_rng(1)
-    frames = [rng.random((16, 16), dtype=np.float32).tobytes() for _ in range(3)]
-    d = Deflated(4)
-    assert [d.add(f) for f in frames[:2]] == [compress(f, 4) for f in frames[:2]] and len(d) == 2
-    assert d.compress(frames[0]) is d.add(frames[0])  # the kept stream itself, not compressed again
-    assert d.compress(frames[2]) == compress(frames[2], 4) and len(d) == 2
-    with pytest.raises(ValueError, match="0..9"):
-        Deflated(10)
+    streams = FrameStreams(level)
+    streams.stack("depth_primary").extend(compress(np.ascontiguousarray(fr, "<f4").tobytes(), level) for fr in depth)
+    return streams
+
+
+def test_the_record_writer_writes_the_bytes_of_tfds_serializer(export, built, tmp_path):
+    """RecordWriter's records (features serialized one by one, frames' bytes as they are, written in pieces) are
+    TFDS's ``EpisodeSerializer`` bytes, framed as ``tf.io.TFRecordWriter`` frames them: for every episode, resized
+    or not, with its frames read from the file or handed over (PNGs, depth streams), at a zlib level or TFDS's
+    default, and with null metadata."""
+    from tasks.rlds.builder import EpisodeSerializer
+    from tasks.rlds.episode import export_frames
+    from tasks.rlds.record import RecordWriter
+    from tasks.rlds.tfrecord import frame
+
+    root, data = export
+    d = dict(data["ep_val_0"])
+    meta = {**d["metadata"], "episode_id": "ep_nulls", "calibration_id": None, "calibration_revision": None}
+    d["metadata_json"] = json.dumps(meta)
+    _write_episode(tmp_path / "ep_nulls.h5", d)
+    sizes = {"rgb_primary": (64, 64), "rgb_wrist": (32, 32), "depth_primary": (64, 64)}
+    paths = [p for ps in episode_files(root).values() for p in ps] + [tmp_path / "ep_nulls.h5"]
+    checked = 0
+    for spec in (built["spec"], spec_from_export(root, sizes, name="databuild_native", version="0.1.0")):
+        for level in (3, None):
+            serialize, writer = EpisodeSerializer(spec, zlib_level=level), RecordWriter(spec, 3, level)
+            for path in paths:
+                tfds_bytes = serialize(read_episode(path, spec, 3)[1])
+                assert writer.serialize(path) == tfds_bytes
+                with h5py.File(path, "r") as f:
+                    arrays = {n: f["observations"][n][()] for n in spec.camera_names}
+                    size = spec.image_sizes["depth_primary"]
+                    depth = [resize_depth(fr, size) for fr in f["observations"]["depth_primary"][()]]
+                frames = {n: export_frames(n, a, spec, 3) for n, a in arrays.items()}
+                assert writer.serialize(path, frames) == tfds_bytes
+                if level is not None:  # the HDF5 writer's chunks are at its gzip level
+                    assert writer.serialize(path, frames, _streams(depth, level)) == tfds_bytes
+                size = writer.write(tmp_path / "one.tfrecord", path, frames)
+                assert size == len(tfds_bytes) and (tmp_path / "one.tfrecord").read_bytes() == frame(tfds_bytes)
+                checked += 1
+    assert checked == 2 * 2 * 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep_nulls.h5", "one.tfrecord"]  # no temporary left
+    writer = RecordWriter(built["spec"], 3, 3)
+    with pytest.raises(ValueError, match="frame count other than T"):
+        writer.serialize(path, {**frames, "rgb_primary": frames["rgb_primary"][:-1]})
+    with pytest.raises(ValueError, match="depth streams at level 4, the record's zlib level is 3"):
+        writer.serialize(path, frames, _streams(depth, 4))
+    with pytest.raises(ValueError, match="rgb_primary: frame 0 is a ndarray, not its encoded bytes"):
+        writer.serialize(path, {"rgb_primary": list(arrays["rgb_primary"])})
+
+
+def test_a_record_given_in_pieces_is_framed_as_one_and_checked(tmp_path):
+    """``write_record_pieces`` writes what ``write_record_file`` writes for the joined bytes; pieces that do not
+    add up to the size are refused, and nothing is left at the path."""
+    from tasks.rlds.tfrecord import read_records, write_record_pieces
+
+    pieces = [b"ab", b"cdef", b"", bytes(range(256)) * 100]
+    joined = b"".join(pieces)
+    write_record_pieces(tmp_path / "pieces.tfrecord", len(joined), pieces)
+    write_record_file(tmp_path / "joined.tfrecord", joined)
+    assert (tmp_path / "pieces.tfrecord").read_bytes() == (tmp_path / "joined.tfrecord").read_bytes()
+    assert read_records(tmp_path / "pieces.tfrecord") == [joined]
+    with pytest.raises(ValueError, match="add up to 25606 bytes, not 25607"):
+        write_record_pieces(tmp_path / "short.tfrecord", len(joined) + 1, pieces)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["joined.tfrecord", "pieces.tfrecord"]
 
 
 def test_writing_records_never_loads_tensorflow(export, tmp_path):

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import tensorflow_datasets as tfds
 
-from tasks.deflate import Deflated
+from tasks.deflate import compress
 from tasks.parallel import bounded_map
 from tasks.rlds.episode import read_episode
 from tasks.rlds.spec import ACTION_DIM, METADATA_TEXT_KEYS, STATE_DIM, RldsSpec, episode_files
@@ -259,17 +259,9 @@ class EpisodeSerializer:
         self._serializer = example_serializer.ExampleSerializer(self.features.get_serialized_info())
         self._zlib_level = zlib_level
 
-    def __call__(self, example: Mapping[str, Any], deflated: Deflated | None = None) -> bytes:
-        """The serialized ``tf.train.Example`` of one episode.
-
-        ``deflated``: zlib streams already made of the episode's depth frames (by the HDF5 writer,
-        at this serializer's level), used instead of compressing those frames again; the bytes are
-        the same either way.
-        """
-        level = self._zlib_level
-        if deflated is not None and level is not None and deflated.level != level:
-            raise ValueError(f"deflated streams at level {deflated.level}, the serializer's zlib level is {level}")
-        with _zlib_level(level, deflated if level is not None else None):
+    def __call__(self, example: Mapping[str, Any]) -> bytes:
+        """The serialized ``tf.train.Example`` of one episode."""
+        with _zlib_level(self._zlib_level):
             encoded = self.features.encode_example(example)
         return self._serializer.get_tf_example(encoded).SerializeToString(deterministic=True)
 
@@ -466,12 +458,13 @@ def write_rlds(
 
 
 @contextlib.contextmanager
-def _zlib_level(level: int | None, deflated: Deflated | None = None) -> Iterator[None]:
+def _zlib_level(level: int | None) -> Iterator[None]:
     """Compress ``Encoding.ZLIB`` tensors at ``level`` while the dataset is written (None: TFDS's default).
 
-    TFDS calls ``zlib.compress(bytes)`` (level 6) in its writer's one process, the serial part of the
-    RLDS export; the stream format does not depend on the level, so every reader is unaffected.
-    With ``deflated`` (at ``level``), a tensor whose bytes it holds a stream of takes that stream.
+    TFDS calls ``zlib.compress(bytes)`` (level 6); at ``level`` they are made by
+    :func:`tasks.deflate.compress` instead, as the export's records are (:mod:`tasks.rlds.record`,
+    whose depth tensors are the HDF5 file's chunks). The stream format does not depend on the
+    level or the compressor, so every reader is unaffected.
     """
     if level is None:
         yield
@@ -480,9 +473,8 @@ def _zlib_level(level: int | None, deflated: Deflated | None = None) -> Iterator
 
     from tensorflow_datasets.core.features import tensor_feature
 
-    streams = deflated if deflated is not None else Deflated(level)
     before = tensor_feature.zlib
-    tensor_feature.zlib = types.SimpleNamespace(compress=streams.compress, decompress=zlib.decompress)
+    tensor_feature.zlib = types.SimpleNamespace(compress=lambda data: compress(data, level), decompress=zlib.decompress)
     try:
         yield
     finally:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,89 @@ def export_frames(name: str, array: np.ndarray, spec: RldsSpec, png_level: int |
     return None
 
 
+@dataclass
+class EpisodeArrays:
+    """One export episode's RLDS values, whole-episode arrays (read by :func:`episode_arrays`).
+
+    ``images``: each camera's and depth map's per-step values handed in (``frames``); the others
+    are read frame by frame from ``obs`` (the file's ``/observations``, open while in use).
+    """
+
+    episode_id: str
+    metadata_json: str
+    fields: dict[str, Any]
+    mask: np.ndarray
+    T: int
+    timestamps: np.ndarray
+    vectors: dict[str, np.ndarray]
+    state: np.ndarray
+    actions: np.ndarray
+    action_joint: np.ndarray
+    instruction: str
+    language: dict[str, Any]
+    images: dict[str, list[Any]]
+    obs: h5py.Group
+
+
+def episode_arrays(
+    f: h5py.File, path: Path, spec: RldsSpec, frames: Mapping[str, list[Any]] | None = None
+) -> EpisodeArrays:
+    """Every value of one open export episode file, checked against the spec.
+
+    Raises:
+        ValueError: when the episode does not match the spec or its file name.
+    """
+    metadata_json = text(f["metadata"][()])
+    meta = json.loads(metadata_json)
+    episode_id = str(meta.get("episode_id"))
+    if episode_id != path.stem:
+        raise ValueError(f"{path}: metadata episode_id {episode_id!r} is not the file name")
+    names = tuple(text(n) for n in f["modality_mask"].attrs["names"])
+    if names != spec.modality_names:
+        raise ValueError(f"{path}: modality_mask names {names} differ from the spec's {spec.modality_names}")
+    mask = np.asarray(f["modality_mask"][()], dtype=bool).reshape(-1)
+    if mask.shape != (len(names),):
+        raise ValueError(f"{path}: modality_mask has {mask.shape[0]} entries for {len(names)} names")
+    T = int(f["timestamps_ns"].shape[0])
+    if T == 0:
+        raise ValueError(f"{path}: episode has no steps")
+    timestamps = np.asarray(f["timestamps_ns"][()], dtype=np.int64)
+    obs = f["observations"]
+    missing = [n for n in (*spec.image_sizes, *spec.vector_dims, "state") if n not in obs]
+    if missing:
+        raise ValueError(f"{path}: /observations lacks {missing}")
+    images = dict(frames or {})
+    short = {n: obs[n].shape[0] for n in spec.image_sizes if obs[n].shape[0] != T}
+    short |= {n: len(v) for n, v in images.items() if len(v) != T}
+    if short:
+        raise ValueError(f"{path}: images with a frame count other than T={T}: {short}")
+    vectors = {n: np.asarray(obs[n][()], dtype=np.float32).reshape(T, -1) for n in spec.vector_dims}
+    for n, dim in spec.vector_dims.items():
+        if vectors[n].shape[1] != dim:
+            raise ValueError(f"{path}: {n} has {vectors[n].shape[1]} dims, the spec {dim}")
+    state = np.asarray(obs["state"][()], dtype=np.float32)
+    actions = np.asarray(f["actions"][()], dtype=np.float32)
+    action_joint = np.asarray(f["action_joint"][()], dtype=np.float32)
+    if state.shape != (T, STATE_DIM) or actions.shape != (T, ACTION_DIM) or action_joint.shape != (T, spec.n_joints):
+        raise ValueError(f"{path}: state {state.shape}, actions {actions.shape}, action_joint {action_joint.shape}")
+    return EpisodeArrays(
+        episode_id=episode_id,
+        metadata_json=metadata_json,
+        fields=_metadata_fields(meta, path),
+        mask=mask,
+        T=T,
+        timestamps=timestamps,
+        vectors=vectors,
+        state=state,
+        actions=actions,
+        action_joint=action_joint,
+        instruction=text(f.attrs.get("language_instruction", "")),
+        language=_language(f, T),
+        images=images,
+        obs=obs,
+    )
+
+
 def read_episode(
     path: Path | str, spec: RldsSpec, png_level: int | None = None, frames: Mapping[str, list[Any]] | None = None
 ) -> tuple[str, dict[str, Any]]:
@@ -105,68 +189,29 @@ def read_episode(
     """
     path = Path(path)
     with h5py.File(path, "r") as f:
-        metadata_json = text(f["metadata"][()])
-        meta = json.loads(metadata_json)
-        episode_id = str(meta.get("episode_id"))
-        if episode_id != path.stem:
-            raise ValueError(f"{path}: metadata episode_id {episode_id!r} is not the file name")
-        names = tuple(text(n) for n in f["modality_mask"].attrs["names"])
-        if names != spec.modality_names:
-            raise ValueError(f"{path}: modality_mask names {names} differ from the spec's {spec.modality_names}")
-        mask = np.asarray(f["modality_mask"][()], dtype=bool).reshape(-1)
-        if mask.shape != (len(names),):
-            raise ValueError(f"{path}: modality_mask has {mask.shape[0]} entries for {len(names)} names")
-        T = int(f["timestamps_ns"].shape[0])
-        if T == 0:
-            raise ValueError(f"{path}: episode has no steps")
-        timestamps = np.asarray(f["timestamps_ns"][()], dtype=np.int64)
-        obs = f["observations"]
-        missing = [n for n in (*spec.image_sizes, *spec.vector_dims, "state") if n not in obs]
-        if missing:
-            raise ValueError(f"{path}: /observations lacks {missing}")
-        frames = dict(frames or {})
-        short = {n: obs[n].shape[0] for n in spec.image_sizes if obs[n].shape[0] != T}
-        short |= {n: len(v) for n, v in frames.items() if len(v) != T}
-        if short:
-            raise ValueError(f"{path}: images with a frame count other than T={T}: {short}")
-        vectors = {n: np.asarray(obs[n][()], dtype=np.float32).reshape(T, -1) for n in spec.vector_dims}
-        for n, dim in spec.vector_dims.items():
-            if vectors[n].shape[1] != dim:
-                raise ValueError(f"{path}: {n} has {vectors[n].shape[1]} dims, the spec {dim}")
-        state = np.asarray(obs["state"][()], dtype=np.float32)
-        actions = np.asarray(f["actions"][()], dtype=np.float32)
-        action_joint = np.asarray(f["action_joint"][()], dtype=np.float32)
-        if (
-            state.shape != (T, STATE_DIM)
-            or actions.shape != (T, ACTION_DIM)
-            or action_joint.shape != (T, spec.n_joints)
-        ):
-            raise ValueError(f"{path}: state {state.shape}, actions {actions.shape}, action_joint {action_joint.shape}")
-        instruction = text(f.attrs.get("language_instruction", ""))
-        lang = _language(f, T)
-        fields = _metadata_fields(meta, path)
-        success = fields["success"]
+        ep = episode_arrays(f, path, spec, frames)
+        T, lang, success = ep.T, ep.language, ep.fields["success"]
         steps = []
         for t in range(T):
             last = t == T - 1
             observation: dict[str, Any] = {}
             for cam in spec.camera_names:
-                if cam in frames:
-                    observation[cam] = frames[cam][t]
+                if cam in ep.images:
+                    observation[cam] = ep.images[cam][t]
                     continue
-                frame = resize_rgb(obs[cam][t], spec.image_sizes[cam])
+                frame = resize_rgb(ep.obs[cam][t], spec.image_sizes[cam])
                 observation[cam] = frame if png_level is None else encode_png(frame, png_level)
             for d in spec.depth_names:
-                observation[d] = frames[d][t] if d in frames else resize_depth(obs[d][t], spec.image_sizes[d])
-            observation.update({n: v[t] for n, v in vectors.items()})
-            observation["state"] = state[t]
-            observation["modality_mask"] = mask
+                observation[d] = ep.images[d][t] if d in ep.images else resize_depth(ep.obs[d][t], spec.image_sizes[d])
+            observation.update({n: v[t] for n, v in ep.vectors.items()})
+            observation["state"] = ep.state[t]
+            observation["modality_mask"] = ep.mask
             steps.append(
                 {
                     "observation": observation,
-                    "action": actions[t],
-                    "action_joint": action_joint[t],
-                    "language_instruction": instruction,
+                    "action": ep.actions[t],
+                    "action_joint": ep.action_joint[t],
+                    "language_instruction": ep.instruction,
                     "language_narration": lang["narration"][t],
                     "language_narration_sources": lang["narration_sources"][t],
                     "language_narration_mask": bool(lang["narration_mask"][t]),
@@ -174,7 +219,7 @@ def read_episode(
                     "language_caption_model": lang["caption_model"][t],
                     "language_caption_mask": bool(lang["caption_mask"][t]),
                     "language_relevance": np.float32(lang["relevance"][t]),
-                    "timestamp_ns": np.int64(timestamps[t]),
+                    "timestamp_ns": np.int64(ep.timestamps[t]),
                     "is_first": t == 0,
                     "is_last": last,
                     "is_terminal": last and success,
@@ -182,4 +227,4 @@ def read_episode(
                     "discount": np.float32(1.0),
                 }
             )
-    return episode_id, {"steps": steps, "episode_metadata": {**fields, "metadata_json": metadata_json}}
+    return ep.episode_id, {"steps": steps, "episode_metadata": {**ep.fields, "metadata_json": ep.metadata_json}}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import struct
 import uuid
+from collections.abc import Iterable
 from pathlib import Path
 
 import google_crc32c
@@ -22,10 +23,13 @@ import google_crc32c
 _MASK_DELTA = 0xA282EAD8
 
 
+def _masked(crc: int) -> int:
+    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+
+
 def masked_crc32c(data: bytes) -> int:
     """TFRecord's masked CRC32C of ``data``."""
-    crc = google_crc32c.value(data)
-    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+    return _masked(google_crc32c.value(data))
 
 
 def frame(data: bytes) -> bytes:
@@ -39,11 +43,31 @@ def write_record_file(path: Path | str, serialized: bytes) -> None:
 
     TFRecord files are framed records back to back, so a shard is such files concatenated.
     """
+    write_record_pieces(path, len(serialized), [serialized])
+
+
+def write_record_pieces(path: Path | str, size: int, pieces: Iterable[bytes]) -> None:
+    """One record given as pieces that add up to ``size`` bytes, as :func:`write_record_file` writes it.
+
+    The pieces are written as they come (never joined), the data's CRC extended piece by piece.
+
+    Raises:
+        ValueError: when the pieces do not add up to ``size`` (nothing is left at ``path``).
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         with open(tmp, "wb") as fh:
-            fh.write(frame(serialized))
+            length = struct.pack("<Q", size)
+            fh.write(length + struct.pack("<I", masked_crc32c(length)))
+            crc, written = 0, 0
+            for piece in pieces:
+                fh.write(piece)
+                crc = google_crc32c.extend(crc, piece)
+                written += len(piece)
+            if written != size:
+                raise ValueError(f"{path}: the record's pieces add up to {written} bytes, not {size}")
+            fh.write(struct.pack("<I", _masked(crc)))
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
