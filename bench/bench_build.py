@@ -20,7 +20,10 @@ Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix, on
 the one local Prefect server `databuild build` starts (:func:`flows.prefect_env.local_api`).
 
-Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--image-size 96] [--pipeline PATH]
+Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--small 10] [--image-size 96] [--pipeline PATH]
+     [--seconds S]
+(``--seconds``: long episodes, e.g. ``--episodes 4 --small 2 --seconds 60 --image-size 256`` for
+the peak memory of a minute-long demonstration's build.)
 (``--pipeline``: another pipeline.yaml for the builds, e.g. to measure a setting; the floor is the same.)
 """
 
@@ -259,6 +262,8 @@ def main() -> None:
     ap.add_argument("--small", type=int, default=10)
     ap.add_argument("--image-size", type=int, default=96)
     ap.add_argument("--pipeline", type=Path, default=None, help="the builds' pipeline.yaml (default: conf's)")
+    long = "episodes this long (the simulator's motion slowed to fill them; default: its own ~6 s)"
+    ap.add_argument("--seconds", type=float, default=None, help=long)
     ap.add_argument("--child", nargs=4, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -270,7 +275,12 @@ def main() -> None:
     config = (args.pipeline or DEFAULT_PIPELINE).resolve()
     work = Path(tempfile.mkdtemp(prefix="databuild-bench-build-"))
     try:
-        simulate(work / "sim", episodes=args.episodes, seed=3, faults="none", image_size=args.image_size)
+        if args.seconds is None:
+            simulate(work / "sim", episodes=args.episodes, seed=3, faults="none", image_size=args.image_size)
+        else:  # long episodes, as bench_episode_memory makes them
+            from bench_episode_memory import _simulate
+
+            _simulate(work / "sim", args.seconds, args.image_size, episodes=args.episodes, seed=3)
         raw, calib = work / "sim" / "raw", work / "sim" / "calib"
         files = sorted(raw.rglob("*.h5"))
         raw_mb = sum(p.stat().st_size for p in files) / 1e6

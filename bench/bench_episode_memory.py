@@ -87,8 +87,8 @@ def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, seconds, rec["status"]
 
 
-def _simulate(root: Path, seconds: float, image_size: int) -> None:
-    """One episode of ``seconds``: the scene's duration set, every motion segment slowed to fill it."""
+def _simulate(root: Path, seconds: float, image_size: int, episodes: int = 1, seed: int = 5) -> None:
+    """``episodes`` of ``seconds`` each: the scene's duration set, every motion segment slowed to fill it."""
     from tasks.simulate import simulate, trajectory, world
 
     sample_scene, time_segments = world.sample_scene, trajectory._time_segments
@@ -103,7 +103,7 @@ def _simulate(root: Path, seconds: float, image_size: int) -> None:
 
     world.sample_scene, trajectory._time_segments = long_scene, slowed
     try:
-        simulate(root, episodes=1, seed=5, faults="none", image_size=image_size)
+        simulate(root, episodes=episodes, seed=seed, faults="none", image_size=image_size)
     finally:
         world.sample_scene, trajectory._time_segments = sample_scene, time_segments
 

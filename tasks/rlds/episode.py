@@ -1,7 +1,10 @@
-"""One HDF5 export episode as a TFDS example of the RLDS features, without tensorflow.
+"""One HDF5 export episode's RLDS values, without tensorflow.
 
-Worker processes run :func:`read_episode` with ``png_level`` set, so the PNG encoding of the
-camera frames (the bulk of the work) happens on every core; TFDS takes the bytes as they are.
+:func:`episode_arrays` reads and checks them as whole-episode arrays (what the export's record
+writer, :mod:`tasks.rlds.record`, serializes); :func:`read_episode` makes them the per-step TFDS
+example that TFDS's own builder path encodes. Worker processes run it with ``png_level`` set, so
+the PNG encoding of the camera frames (the bulk of the work) happens on every core; TFDS takes
+the bytes as they are.
 """
 
 from __future__ import annotations
@@ -74,8 +77,9 @@ def export_frames(name: str, array: np.ndarray, spec: RldsSpec, png_level: int |
     """Per-step RLDS values of one modality array as the HDF5 export writes it, or None if RLDS has no such image.
 
     Cameras become PNG bytes at ``png_level`` (arrays when None), depth maps stay float32 arrays.
-    The export's writer hands these to :func:`read_episode` (``frames``), so the frames it has in
-    memory are not read back and decompressed from the file it just wrote.
+    The export's writer hands a camera's PNGs to the record writer (:mod:`tasks.rlds.record`; its
+    depth goes as the HDF5 file's chunks), so the frames it has in memory are not read back and
+    decompressed from the file it just wrote; :func:`read_episode` takes these too.
     """
     if name in spec.camera_names:
         frames = [resize_rgb(frame, spec.image_sizes[name]) for frame in array]
