@@ -102,6 +102,15 @@ def _old_record(path: Path, rlds: dict[str, Any], frames: dict[str, list[Any]], 
         tensor_feature.zlib = before
 
 
+def _keyed(frames: dict[str, list[Any]], streams: Any, names: tuple[str, ...]) -> dict[bytes, bytes]:
+    """Session 18's ``Deflated``: each depth frame's stream under the frame's bytes."""
+    return {
+        np.ascontiguousarray(fr, "<f4").tobytes(): s
+        for d in names
+        for fr, s in zip(frames[d], streams.streams[d], strict=True)
+    }
+
+
 def _old_export(job: dict[str, Any]) -> Path:
     """Session 18's export of one episode: depth frames kept as arrays and as their streams' keys, then the record."""
     from flows.export_stage import episode_partials
@@ -127,11 +136,7 @@ def _old_export(job: dict[str, Any]) -> Path:
         out, Path(job["processed"]), spec, shapes, extra_metadata=job["extra"], gzip_level=job["gzip_level"],
         on_array=see, depth_streams=streams,
     )  # fmt: skip
-    keyed = {  # session 18's Deflated: each depth frame's stream under the frame's bytes
-        np.ascontiguousarray(fr, "<f4").tobytes(): s
-        for d in rlds["spec"].depth_names
-        for fr, s in zip(frames[d], streams.streams[d], strict=True)
-    }
+    keyed = _keyed(frames, streams, rlds["spec"].depth_names)
     del streams
     record = Path(job["cache_root"]) / "old.tfrecord"
     write_record_file(record, _old_record(out, rlds, frames, keyed))
@@ -179,11 +184,7 @@ def _record_times(root: str, out: str, recs: list[dict[str, Any]], work: Path) -
         )  # fmt: skip
         pngs = {c: export_frames(c, arrays[c], spec, rlds["png_level"]) for c in spec.camera_names}
         depth = {d: export_frames(d, arrays[d], spec, None) for d in spec.depth_names}
-        keyed = {
-            np.ascontiguousarray(fr, "<f4").tobytes(): s
-            for d in spec.depth_names
-            for fr, s in zip(depth[d], streams.streams[d], strict=True)
-        }
+        keyed = _keyed(depth, streams, spec.depth_names)
         writer = RecordWriter(spec, rlds["png_level"], rlds["zlib_level"])
         order = ("the build", "session 18") if i % 2 == 0 else ("session 18", "the build")
         for variant in order:

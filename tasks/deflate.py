@@ -74,6 +74,26 @@ def create_frames(group: h5py.Group, name: str, shape: tuple[int, ...], dtype: n
     )  # fmt: skip
 
 
+def stored_as_streams(ds: h5py.Dataset, shape: tuple[int, ...], dtype: np.dtype, level: int | None) -> bool:
+    """Whether ``ds``'s chunks are the zlib streams at ``level`` of (T, ...) ``dtype`` frames of ``shape``, one each.
+
+    Same shape and dtype (little-endian), one frame per chunk, gzip at ``level`` and no other filter:
+    each chunk, as stored, is ``compress(frame.tobytes(), level)`` (a frame stack :func:`write_frames`
+    wrote), so it can go into an export or a record as it is.
+    """
+    return (
+        level is not None
+        and ds.shape == tuple(shape)
+        and ds.dtype == np.dtype(dtype).newbyteorder("<")
+        and ds.chunks == (1, *shape[1:])
+        and ds.compression == "gzip"
+        and ds.compression_opts == level
+        and not ds.shuffle
+        and not ds.fletcher32
+        and ds.scaleoffset is None
+    )
+
+
 def write_frames(ds: h5py.Dataset, frames: np.ndarray, level: int, keep: list[bytes] | None = None) -> None:
     """Each frame as one gzip chunk deflated here: what HDF5's deflate filter stores, a zlib stream of its bytes.
 

@@ -20,7 +20,16 @@ import numpy as np
 
 from tasks.atomic import atomic_path
 from tasks.conventions import ACTION_LAYOUT, POSE_LAYOUT
-from tasks.deflate import FrameStreams, create_frames, decompress, get_chunk, put_chunk, read_array, write_frames
+from tasks.deflate import (
+    FrameStreams,
+    create_frames,
+    decompress,
+    get_chunk,
+    put_chunk,
+    read_array,
+    stored_as_streams,
+    write_frames,
+)
 from tasks.modality_spec import ModalitySpec
 from tasks.processed_io import get_json
 from tasks.resize import resize_frames
@@ -122,7 +131,7 @@ def write_export_episode(
             shape, dtype = (T, *shapes[m.name]), _dtype(m.kind, m.dtype)
             framed = len(shape) >= 3 and T > 0  # one frame per chunk
             keep = depth_streams.stack(m.name) if depth_streams is not None and m.kind == ModalityKind.DEPTH else None
-            if present and framed and _copyable(src[key], shape, dtype, gzip_level):
+            if present and framed and stored_as_streams(src[key], shape, dtype, gzip_level):
                 ds = create_frames(obs, m.name, shape, dtype, gzip_level)
                 data = _copy_frames(src[key], ds, keep)
             else:
@@ -158,20 +167,6 @@ def write_export_episode(
         _copy_language(src, f.create_group("language"), T)
         meta = {**get_json(src, "metadata"), **extra_metadata}
         f.create_dataset("metadata", data=json.dumps(meta, sort_keys=True), dtype=h5py.string_dtype())
-
-
-def _copyable(src: h5py.Dataset, shape: tuple[int, ...], dtype: np.dtype, level: int) -> bool:
-    """Whether ``src``'s chunks are the export's as they are: same shape and dtype, one frame per chunk, gzip only."""
-    return (
-        src.shape == shape
-        and src.dtype == np.dtype(dtype).newbyteorder("<")
-        and src.chunks == (1, *shape[1:])
-        and src.compression == "gzip"
-        and src.compression_opts == level
-        and not src.shuffle
-        and not src.fletcher32
-        and src.scaleoffset is None
-    )
 
 
 def _copy_frames(src: h5py.Dataset, dst: h5py.Dataset, keep: list[bytes] | None) -> np.ndarray:

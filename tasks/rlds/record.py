@@ -29,7 +29,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from tasks.deflate import FrameStreams, compress, get_chunk
+from tasks.deflate import FrameStreams, compress, get_chunk, stored_as_streams
 from tasks.resize import resize_depth, resize_rgb
 from tasks.rlds.episode import EpisodeArrays, encode_png, episode_arrays
 from tasks.rlds.spec import RldsSpec
@@ -109,8 +109,7 @@ def step_items(ep: EpisodeArrays, spec: RldsSpec, images: Mapping[str, Sequence[
 
 def _depth_streams(ds: h5py.Dataset, size: tuple[int, int], level: int | None) -> list[bytes]:
     """Each depth frame's zlib stream: the file's gzip chunk as stored when it is one (at ``level``), else made."""
-    chunked = ds.chunks == (1, *ds.shape[1:]) and ds.compression == "gzip" and not ds.shuffle and not ds.fletcher32
-    as_stored = chunked and level is not None and ds.compression_opts == level and tuple(ds.shape[1:]) == tuple(size)
+    as_stored = stored_as_streams(ds, (ds.shape[0], *size), np.float32, level)
     out = []
     for t in range(ds.shape[0]):
         if as_stored:

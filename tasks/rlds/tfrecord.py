@@ -12,13 +12,13 @@ export; a test pins the bytes against ``tf.io.TFRecordWriter``'s.
 
 from __future__ import annotations
 
-import os
 import struct
-import uuid
 from collections.abc import Iterable
 from pathlib import Path
 
 import google_crc32c
+
+from tasks.atomic import atomic_path
 
 _MASK_DELTA = 0xA282EAD8
 
@@ -54,23 +54,17 @@ def write_record_pieces(path: Path | str, size: int, pieces: Iterable[bytes]) ->
     Raises:
         ValueError: when the pieces do not add up to ``size`` (nothing is left at ``path``).
     """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as fh:
-            length = struct.pack("<Q", size)
-            fh.write(length + struct.pack("<I", masked_crc32c(length)))
-            crc, written = 0, 0
-            for piece in pieces:
-                fh.write(piece)
-                crc = google_crc32c.extend(crc, piece)
-                written += len(piece)
-            if written != size:
-                raise ValueError(f"{path}: the record's pieces add up to {written} bytes, not {size}")
-            fh.write(struct.pack("<I", _masked(crc)))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+        length = struct.pack("<Q", size)
+        fh.write(length + struct.pack("<I", masked_crc32c(length)))
+        crc, written = 0, 0
+        for piece in pieces:
+            fh.write(piece)
+            crc = google_crc32c.extend(crc, piece)
+            written += len(piece)
+        if written != size:
+            raise ValueError(f"{path}: the record's pieces add up to {written} bytes, not {size}")
+        fh.write(struct.pack("<I", _masked(crc)))
 
 
 def read_records(path: Path | str) -> list[bytes]:
