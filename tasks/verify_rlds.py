@@ -9,6 +9,7 @@ kept. The checks and the result are :mod:`tasks.verify`'s; the tiny policy here 
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -355,9 +356,13 @@ def verify_rlds(
         policies = {t.name: NumpyPolicy(t) for t, _, _ in active}
         names = [t.name for t, _, _ in active]
         reuse = {e: s for e, s in (known or {}).items() if all(n in s for n in names)}
+        seen: Counter[str] = Counter()  # ids read so far
 
         def check(ep: dict[str, Any]) -> None:
             eid = text(ep["episode_id"])
+            seen[eid] += 1
+            if seen[eid] > 1:  # an id the dataset repeats (Bridge's is the episode's index in its source file)
+                eid = f"{eid}#{seen[eid]}"
             for t, plan, tally in active:
                 one = Tally(t, "rlds", plan)
                 batch = target_batch(t, plan, ep, schema.has_language)
@@ -380,6 +385,8 @@ def verify_rlds(
                 break
             before = len(lead.episodes)
             order = episode_ids(builder, split, take=left) if reuse else []
+            if len(set(order)) < len(order) or any(e in seen for e in order):
+                order = []  # ids that repeat name no episode: nothing known is matched, every episode is read
             skip = [e for e in order if e in reuse]
             if split in made:
                 pipeline = made.pop(split)

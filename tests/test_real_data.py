@@ -240,3 +240,40 @@ def test_real_d435_frames_through_every_per_episode_stage_and_the_export(referen
     partial = depth_partial(dep_x, every=1, key="depth_primary")
     assert partial.invalid == int(np.count_nonzero(dep_x == 0))  # holes are counted, not averaged in
     assert partial.values.count[0] == int(np.count_nonzero(dep_x))
+
+
+def test_verify_reads_the_real_bridge_set_as_octo_would(bridge, tmp_path):
+    """Our tf.data loader check on an RLDS dataset we did not write: every episode of both splits counted.
+
+    Bridge's JPEG frames are decoded and resized to Octo's 256x256, its state and action checked on
+    every step. Its ``episode_metadata/episode_id`` is the episode's index in its source file, so the
+    50 episodes share 8 ids; each is still counted once, ``max_episodes`` counts episodes, and no
+    finding kept from an earlier read is matched to an episode by such an id.
+    """
+    from tasks.targets import load_target
+    from tasks.verify_rlds import verify_rlds
+
+    path = tmp_path / "bridge_octo.yaml"
+    path.write_text(
+        "name: bridge_octo\ndoc: Octo reading BridgeData.\n"
+        "cameras:\n  - {name: image_0, height: 256, width: 256, required: true}\n"
+        "  - {name: image_1, height: 128, width: 128, required: false}\n"
+        "proprio:\n  - {key: state, dim: 7}\naction: {key: action, dim: 7}\nlanguage: true\nloaders: [rlds]\n"
+        "ranges:\n  - {key: image_0, min: 0, max: 255}\n  - {key: action, index: 6, min: 0.0, max: 1.0}\n"
+    )
+    target = load_target(path)
+    ids = [
+        int(ep["episode_metadata"]["episode_id"]) for s in ("train", "val") for ep in bridge["builder"].as_dataset(s)
+    ]
+    assert len(ids) == 50 and len(set(ids)) == 8
+    result = verify_rlds(BRIDGE, [target])
+    (t,) = result["targets"]
+    assert result["passed"] and t["passed"], t["problems"]
+    assert (t["episodes"], t["steps"], t["splits"]) == (50, 500, {"train": 25, "val": 25})
+    assert t["frame_steps"] == t["forward"]["steps"] == 150  # steps 0, 4, 8 of ten: Bridge never sets is_last
+    assert len(result["episodes"]) == 50
+    # findings kept from that read cannot be matched to episodes by an id that repeats: all are read again
+    again = verify_rlds(BRIDGE, [target], known=result["episodes"])
+    assert again["targets"] == result["targets"] and len(again["episodes"]) == 50
+    (some,) = verify_rlds(BRIDGE, [target], max_episodes=30)["targets"]
+    assert (some["episodes"], some["steps"], some["splits"]) == (30, 300, {"train": 25, "val": 5})
