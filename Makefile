@@ -45,6 +45,7 @@ demo: $(STAMP) system-deps
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check flows tasks tests bench
+	$(VENV)/bin/ruff format --check flows tasks tests bench
 
 test: $(STAMP) system-deps browser-deps lint
 	$(PY) -m pytest

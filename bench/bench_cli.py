@@ -62,9 +62,7 @@ def _run(mode: str, args: list[str]) -> tuple[float, float]:
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("PREFECT_API_URL", None)
-    run = subprocess.run(
-        [sys.executable, "-c", _CHILD, mode, *args], cwd=ROOT, env=env, capture_output=True, text=True
-    )
+    run = subprocess.run([sys.executable, "-c", _CHILD, mode, *args], cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if run.returncode != 0:
         raise SystemExit(f"{mode} {args[0]} failed:\n{run.stderr[-3000:]}")

@@ -29,8 +29,13 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--config", type=Path, default=DEFAULT_PIPELINE)
     b.add_argument("--dataset")
     b.add_argument("--version", help="publish exactly this x.y.z (default: export.version, then the next patch)")
-    b.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
-                   help="wait this long for another build on the same --out to finish (default: refuse at once)")
+    b.add_argument(
+        "--wait",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="wait this long for another build on the same --out to finish (default: refuse at once)",
+    )
     t = sub.add_parser("templates", help="Tier 1 instruction templates: draw one for an episode, or their shares")
     tsub = t.add_subparsers(dest="action", required=True)
     d = tsub.add_parser("draw", help="the template a collection station should show for an episode (seeded)")

@@ -136,9 +136,7 @@ def card_and_review_page(
         for rel in card_facts.PLOT_FILES.values():
             (staging / rel).unlink(missing_ok=True)
     card = dataset_card.write_card(facts, staging, plots_drawn=early)
-    plots = [
-        (name.replace("_", " "), rel) for name, rel in card_facts.PLOT_FILES.items() if (staging / rel).is_file()
-    ]
+    plots = [(name.replace("_", " "), rel) for name, rel in card_facts.PLOT_FILES.items() if (staging / rel).is_file()]
     review_page.write_review_page(
         staging / "review.html",
         report["episodes"],

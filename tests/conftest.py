@@ -19,6 +19,7 @@ from flows.prefect_env import configure  # noqa: E402
 
 configure()
 
+
 def _test_pipeline() -> Path:
     """conf/pipeline.yaml for the many small builds of the suite: threads, and TF/torch in this process.
 

@@ -72,7 +72,7 @@ def test_publish_never_replaces_a_version(tmp_path: Path):
 
 
 def test_manifest_lists_every_file_and_leaves_out_the_volatile_ones(tmp_path: Path):
-    files = {"hdf5/train/e1.h5": b"x" * 10, "report.json": b"{}", "stats.json": b"{\"n\": 1}"}
+    files = {"hdf5/train/e1.h5": b"x" * 10, "report.json": b"{}", "stats.json": b'{"n": 1}'}
     v = _published(tmp_path, "0.1.0", "k1", files)
     manifest = json.loads((v / "manifest.json").read_text())
     assert set(manifest["files"]) == set(files)

@@ -352,4 +352,3 @@ def test_lerobot_stats_shape(finalized):
     assert out["observation.images.rgb_primary"]["count"] == [5]  # sampled frames 0, 10, ..., 40
     assert out["action"]["count"] == [50]
     json.dumps(out, allow_nan=False)
-
