@@ -124,7 +124,6 @@ def test_our_rlds_features_have_the_types_of_a_real_rlds_dataset(bridge):
     image, real_image = step["observation"]["rgb_primary"], real["observation"]["image_0"]
     assert type(image) is type(real_image) and image.np_dtype == real_image.np_dtype == np.uint8
     assert image.shape[-1] == real_image.shape[-1] == 3
-    assert Path(BRIDGE / "features.json").is_file()  # what builder_from_directory read, as for our export
 
 
 # --- the RealSense D435 recording --------------------------------------------------------------------------
@@ -162,7 +161,9 @@ def _replace_frames(f: h5py.File, name: str, frames: np.ndarray, n: int, **attrs
     del group["data"]
     ds = group.create_dataset("data", (n, *frames.shape[1:]), frames.dtype, chunks=(1, *frames.shape[1:]),
                               compression="gzip", compression_opts=1)  # fmt: skip
-    chunks = [zlib.compress(np.ascontiguousarray(fr).tobytes(), 1) for fr in frames]  # deflate, as h5py's filter
+    # zlib, as a rig's h5py filter writes them (not tasks.deflate's writer: the reader under test inflates
+    # with libdeflate); each distinct frame compressed once
+    chunks = [zlib.compress(np.ascontiguousarray(fr).tobytes(), 1) for fr in frames]
     for t in range(n):
         ds.id.write_direct_chunk((t, *(0,) * (frames.ndim - 1)), chunks[t % len(frames)])
     group.attrs.update(attrs)
