@@ -1,18 +1,14 @@
-"""Benchmark: the per-episode stages' peak memory on a long episode, against session 17's chain.
+"""Benchmark: the per-episode stages' peak memory on a long episode, against session 20's chain.
 
 A real rig's demonstration can last a minute or more (1,800 frames per camera at 30 Hz); the
 simulator's last a few seconds. This simulates one episode of ``--seconds`` (its motion slowed to
 fill them) at ``--image-size`` and runs every per-episode stage on it (:func:`flows.fanout.run_episode`,
 no Prefect), each run in a fresh process, printing the process's peak resident memory and time:
-- as the build runs them: a BGR stream turned RGB where it is and encoded frames decoded into
-  their place in the stack; depth completion counted a slice of frames at a time; align consumes
-  the raw episode stream by stream, camera frames gathered straight into the aligned stack, depth
-  scaled to metres a few frames at a time; nothing of raw kept after align;
-- session 17's chain: BGR turned RGB into a new stack, encoded frames decoded into a list then
-  stacked, depth completion counted over the whole stack, raw kept to the end, each aligned stack
-  gathered through a copy, each depth stack scaled as one float64 product.
-Both give the same processed file (``tests/test_align.py``, ``tests/test_validate.py`` and
-``tests/test_raw_format.py`` pin the values). Alternates, two rounds
+- as the build runs them: the reader decodes every camera and depth frame, summarises each (for
+  validation) and keeps only those on the control timeline (``flows.episode_stages._frames_align_takes``),
+  about a third of a 30 Hz camera's at 10 Hz;
+- session 20's chain: every frame held until align (the reader given no frames to keep).
+Both give the same processed file (``tests/test_frames_kept.py`` pins it). Alternates, two rounds
 each; never asserts.
 
 Run: .venv/bin/python bench/bench_episode_memory.py [--seconds 60] [--image-size 256]
@@ -30,25 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-
-def _old_take(arr: np.ndarray, idx: np.ndarray) -> np.ndarray:  # session 17: through a copy of the rows
-    out = np.zeros((idx.shape[0], *arr.shape[1:]), dtype=arr.dtype)
-    has = idx >= 0
-    out[has] = arr[idx[has]]
-    return out
-
-
-def _old_metres(depth: np.ndarray, scale: float) -> np.ndarray:  # session 17: one float64 product
-    return (depth.astype(np.float64) * scale).astype(np.float32)
-
-
-def _old_decode_frames(path, key, blobs, encoding):  # session 17: a list of frames, then stacked
-    from tasks.raw_format import decode_frame
-
-    frames = [decode_frame(np.asarray(b, dtype=np.uint8).tobytes(), encoding) for b in blobs]
-    return np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+BASELINE = "session 20"
 
 
 def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
@@ -57,27 +35,10 @@ def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
 
     from flows import episode_stages, fanout
     from flows.context import load_context
-    from tasks import align, raw_format, validate
     from tasks.paths import DEFAULT_PIPELINE
 
-    if variant == "session 17":
-        align._take, align._metres = _old_take, _old_metres
-        validate.COUNT_FRAMES = 2**62  # the whole stack in one count
-        bgr_to_rgb, aligned_from = raw_format.bgr_to_rgb, align.align
-        raw_format.bgr_to_rgb = lambda frames, in_place=False: bgr_to_rgb(frames)
-        raw_format._decode_frames = _old_decode_frames
-        align.align = lambda *a, consume=False, **k: aligned_from(*a, **k)
-        real_align = episode_stages.align
-
-        def keeping_raw(rec, ctx, memo=None):
-            raw = None if memo is None else memo.get("raw")
-            try:
-                return real_align(rec, ctx, memo)
-            finally:
-                if raw is not None:
-                    memo["raw"] = raw
-
-        episode_stages.align = keeping_raw
+    if variant == BASELINE:
+        episode_stages._frames_align_takes = lambda ctx: lambda timeline: None  # every frame held
     fanout.get_run_logger = lambda: logging.getLogger("bench")
     ctx = load_context(Path(root) / "raw", Path(root) / "calib", Path(out), DEFAULT_PIPELINE)
     (raw,) = fanout.discover(ctx.raw_root)
@@ -128,7 +89,7 @@ def main() -> None:
         (raw,) = (work / "sim" / "raw").rglob("*.h5")
         with h5py.File(raw) as f:
             frames = f["observations/rgb_primary/timestamps_ns"].shape[0]
-        runs: dict[str, list[tuple[float, float]]] = {"the build": [], "session 17": []}
+        runs: dict[str, list[tuple[float, float]]] = {"the build": [], BASELINE: []}
         for r in range(args.rounds):
             for variant in runs:
                 out = work / f"out-{r}-{variant.replace(' ', '')}"
@@ -139,10 +100,10 @@ def main() -> None:
                 shutil.rmtree(out, ignore_errors=True)
         size = f"{args.image_size} px ({frames} RGB frames)"
         print(f"one {args.seconds:.0f} s episode at {size}, every per-episode stage:")
-        base = statistics.median(mb for mb, _ in runs["session 17"])
+        base = statistics.median(mb for mb, _ in runs[BASELINE])
         for variant, rs in runs.items():
             mb, s = statistics.median(m for m, _ in rs), statistics.median(x for _, x in rs)
-            print(f"  {variant:12s} peak RSS {mb:6.0f} MB ({mb / base:4.2f}x session 17's)  {s:5.2f} s")
+            print(f"  {variant:12s} peak RSS {mb:6.0f} MB ({mb / base:4.2f}x {BASELINE}'s)  {s:5.2f} s")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

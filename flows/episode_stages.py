@@ -54,7 +54,7 @@ from tasks.processed_io import (
     write_groups,
     write_processed,
 )
-from tasks.raw_format import RawEpisodeError, read_raw_episode
+from tasks.raw_format import KeepFrames, RawEpisodeError, read_raw_episode
 from tasks.task_catalogue import load_catalogue, task_modalities_check
 from tasks.vocab import ID_PATTERN, Check, ColorOrder, Encoding, ModalityKind, Severity, Stage, Status
 
@@ -111,12 +111,35 @@ def _decoded(ep: RawEpisode) -> RawEpisode:
     return replace(ep, observations=obs)
 
 
+def _frames_align_takes(ctx: BuildContext) -> KeepFrames:
+    """What the reader keeps of each camera and depth stream: the frames align takes.
+
+    About a third of a 30 Hz camera's frames on a 10 Hz timeline; validation reads every frame's
+    summary, made as the reader decodes them. The episode's calibration (for its clock offsets) is
+    resolved here as validate resolves it; when it or the timeline is unusable every frame is
+    kept, and the stage that needs them says why.
+    """
+
+    def keep(timeline: RawEpisode) -> dict[str, np.ndarray] | None:
+        try:
+            clock = _calibration({"metadata": timeline.metadata}, ctx).calib.clock_offsets()
+            alignment = ctx.cfg.alignment
+            return align_mod.frame_rows(timeline, clock, control_hz=alignment.control_hz, required=ctx.spec.required)
+        except (CalibrationError, ConfigError, align_mod.AlignError):
+            return None
+
+    return keep
+
+
 def _raw(rec: Record, ctx: BuildContext, memo: Memo | None) -> RawEpisode:
-    """The decoded raw episode: read once per chain (ingest's cache entry holds no copy of it)."""
+    """The decoded raw episode, read once per chain (ingest's cache entry holds no copy of it).
+
+    Its camera and depth streams hold only the frames align takes (:func:`_frames_align_takes`).
+    """
     if memo is None:
-        return _decoded(read_raw_episode(ctx.raw_root / rec["file"]))
+        return _decoded(read_raw_episode(ctx.raw_root / rec["file"], keep=_frames_align_takes(ctx)))
     if "raw" not in memo:
-        memo["raw"] = _decoded(read_raw_episode(ctx.raw_root / rec["file"]))
+        memo["raw"] = _decoded(read_raw_episode(ctx.raw_root / rec["file"], keep=_frames_align_takes(ctx)))
     return memo["raw"]
 
 

@@ -9,18 +9,18 @@ statistics, because a contact spike between two steps is invisible to a single s
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
 
-from tasks.episode import AlignedEpisode, AlignedStream, NativeStream, RawEpisode, Stream
+from tasks.episode import FT_STREAM, AlignedEpisode, AlignedStream, NativeStream, RawEpisode, Stream, is_frame_stream
 from tasks.timebase import clean_order, host_time_ns
 from tasks.timebase import period_ns as rate_to_period_ns
 
 STAGE_VERSION = 3  # bump when output for the same inputs changes; 2: stacks at export size at gzip 4; 3: libdeflate
 
-FT_STREAM = "force_torque"
 FT_DIM = 6
 DEPTH_SCALE_ATTR = "depth_scale"
 
@@ -176,12 +176,54 @@ def window_stats(
 def _clean(eid: str, name: str, stream: Stream, offset_ns: int) -> tuple[np.ndarray, np.ndarray]:
     """Host times sorted and de-duplicated, and the arrival-order index of each kept sample."""
     ts = host_time_ns(stream, offset_ns)  # (N,) int64 arrival order
-    if ts.shape[0] != stream.data.shape[0]:
-        raise AlignError(
-            f"episode {eid!r}: stream {name!r} has {stream.data.shape[0]} samples but {ts.shape[0]} timestamps"
-        )
+    held = stream.data.shape[0] if stream.rows is None else ts.shape[0]
+    if ts.shape[0] != held:
+        raise AlignError(f"episode {eid!r}: stream {name!r} has {held} samples but {ts.shape[0]} timestamps")
     order = clean_order(ts)  # (M,) int64
     return ts[order], order
+
+
+def frame_rows(
+    raw: RawEpisode, clock_offsets: Mapping[str, int], *, control_hz: float, required: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """The arrival rows :func:`align` takes of each observation stream: all it reads of a camera's frames.
+
+    A function of the streams' timestamps alone (their data may be unread: the reader's
+    :data:`~tasks.raw_format.KeepFrames` calls this), with the same timeline and choice as ``align``.
+
+    Returns:
+        Stream name -> (K,) int64 increasing, unique arrival-order rows.
+
+    Raises:
+        AlignError: as ``align`` raises for the timeline (a required stream missing, no shared span).
+    """
+    grid = control_grid(*common_span(raw, clock_offsets, required), control_hz)  # (T,) int64
+    out = {}
+    for name, stream in raw.observations.items():
+        ts = host_time_ns(stream, clock_offsets.get(name, 0))  # (N,) arrival order
+        order = clean_order(ts)  # (M,)
+        idx = nearest_before(ts[order], grid)  # (T,) into the cleaned stream
+        out[name] = np.unique(order[idx[idx >= 0]])  # (K,)
+    return out
+
+
+def _held(eid: str, name: str, stream: Stream, rows: np.ndarray) -> np.ndarray:
+    """Where arrival ``rows`` (-1: none) are in ``stream.data``, which holds only ``stream.rows`` of them."""
+    if stream.rows is None:
+        return rows
+    has = rows >= 0  # (T,)
+    if stream.rows.shape[0] == 0:
+        at, absent = np.zeros_like(rows), has
+    else:
+        at = np.minimum(np.searchsorted(stream.rows, rows), stream.rows.shape[0] - 1)  # (T,)
+        absent = has & (stream.rows[at] != rows)
+    if absent.any():
+        missing = np.setdiff1d(rows[has], stream.rows)
+        raise AlignError(
+            f"episode {eid!r}: stream {name!r} was read without frame(s) {missing[:5].tolist()} that the timeline "
+            f"takes (its frames were kept for other clock offsets or settings); read it with every frame"
+        )
+    return np.where(has, at, -1)
 
 
 def _native_period_ns(stream: Stream, ts: np.ndarray, fallback_ns: int) -> float:
@@ -196,15 +238,29 @@ def _native_period_ns(stream: Stream, ts: np.ndarray, fallback_ns: int) -> float
 
 
 def _resample(
-    ts: np.ndarray, data: np.ndarray, grid: np.ndarray, limit_ns: float, order: np.ndarray | None = None
+    ts: np.ndarray,
+    data: np.ndarray,
+    grid: np.ndarray,
+    limit_ns: float,
+    order: np.ndarray | None = None,
+    held: Callable[[np.ndarray], np.ndarray] | None = None,
+    alias: bool = False,
 ) -> AlignedStream:
-    """Causal resampling of a cleaned stream; ``order`` maps cleaned to arrival rows of ``data``."""
+    """Causal resampling of a cleaned stream.
+
+    ``order`` maps cleaned to arrival rows; ``held`` maps those to rows of ``data`` (a stream read
+    with only some of its frames). ``alias``: ``data`` is the caller's to give up, so when the
+    steps take its rows once each, in order (a camera read with only the frames the timeline
+    takes), it is the aligned data itself, not a copy.
+    """
     idx = nearest_before(ts, grid)  # (T,) int64 into the cleaned stream
     has = idx >= 0  # (T,) bool
     rows = idx if order is None else np.where(has, _take(order, idx), -1)  # (T,) int64 rows of data
+    rows = rows if held is None else held(rows)  # (T,) where those rows are in data
     staleness = np.where(has, grid - _take(ts, idx), -1).astype(np.int64)  # (T,) int64
+    same = alias and rows.shape[0] == data.shape[0] and bool((rows == np.arange(rows.shape[0])).all())
     return AlignedStream(
-        data=_take(data, rows),  # (T, ...)
+        data=data if same else _take(data, rows),  # (T, ...)
         source_index=idx,
         staleness_ns=staleness,
         valid=has & (staleness <= limit_ns),  # (T,) bool
@@ -277,10 +333,12 @@ def align(
         ft_zero_offset: Six values subtracted from raw force-torque readings.
         consume: the caller gives ``raw`` up: each camera and depth stream is taken out of
             ``raw.observations`` once it is aligned, so a long episode's raw frames (if nothing
-            else holds them) go as its aligned ones come, instead of all of both at once.
+            else holds them) go as its aligned ones come, instead of all of both at once. A
+            camera stream read with only the frames the steps take, once each and in order,
+            becomes the aligned frames as it is (no copy).
 
     Returns:
-        The aligned episode (all arrays new).
+        The aligned episode (all arrays new, but for those frames when ``consume``).
 
     Raises:
         AlignError: A required stream is missing or empty, the span is empty, or a stream's
@@ -294,7 +352,8 @@ def align(
 
     def resample(stream: Stream, ts: np.ndarray, data: np.ndarray, order: np.ndarray | None = None) -> AlignedStream:
         limit = max_staleness_periods * _native_period_ns(stream, ts, control_period)
-        return _resample(ts, data, grid, limit, order)
+        held = None if stream.rows is None else functools.partial(_held, eid, stream.name, stream)
+        return _resample(ts, data, grid, limit, order, held, alias=consume and stream.rows is not None)
 
     observations: dict[str, AlignedStream] = {}
     native: dict[str, NativeStream] = {}
@@ -303,7 +362,7 @@ def align(
         stream = raw.observations[name]
         scale = _depth_scale(eid, name, stream, scales)
         ts, order = _clean(eid, name, stream, clock_offsets.get(name, 0))
-        if stream.data.ndim > 2 and name != FT_STREAM:
+        if is_frame_stream(name, stream.data.ndim):
             # Images and depth: gather only the T chosen frames; a cleaned copy of the whole
             # stream would double the episode's memory for nothing.
             aligned = resample(stream, ts, stream.data, order)

@@ -231,6 +231,7 @@ def marker_track_from_depth(
     params: GeometryParams,
     *,
     surface_offset_m: float = 0.0,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """The seen marker's centre in the base frame, from its pixel and the depth there (no FK involved).
 
@@ -240,11 +241,13 @@ def marker_track_from_depth(
 
     Args:
         seen_uv: (F, 2) marker centroids in pixels, NaN where not seen.
-        depth: (F, H, W) depth aligned to that camera, m, 0 = hole.
+        depth: (N, H, W) depth aligned to that camera, m, 0 = hole.
         K: (3, 3) intrinsics.
         T_base_camera: (4, 4) camera pose.
         params: ``depth_radius_px``.
         surface_offset_m: Marker radius.
+        rows: (F,) the depth frame of each centroid (default: frame t for centroid t; no copy of
+            the frames is made either way).
 
     Returns:
         (F, 3) base-frame points, NaN rows where the marker or its depth is missing.
@@ -261,7 +264,7 @@ def marker_track_from_depth(
         u, v = round(seen[t, 0]), round(seen[t, 1])
         if not (0 <= u < W and 0 <= v < H):
             continue
-        patch = depth[t, max(v - r, 0) : v + r + 1, max(u - r, 0) : u + r + 1]
+        patch = depth[t if rows is None else rows[t], max(v - r, 0) : v + r + 1, max(u - r, 0) : u + r + 1]
         good = patch[np.isfinite(patch) & (patch > 0)]
         if good.size * 2 < patch.size:
             continue
@@ -280,6 +283,7 @@ def depth_fk_check(
     params: GeometryParams,
     *,
     surface_offset_m: float = 0.0,
+    rows: np.ndarray | None = None,
 ) -> tuple[CheckResult, dict[str, Any]]:
     """Check that the depth camera sees a surface where forward kinematics puts the gripper.
 
@@ -290,28 +294,31 @@ def depth_fk_check(
         gripper_points_base: (T, 3) FK gripper (marker) point per frame, base frame; NaN rows are skipped.
         params: Limits.
         surface_offset_m: The seen surface is this far in front of the FK point (a marker sphere's radius).
+        rows: (T,) the frames of ``depth`` the points are for (default: all of them, in order; no
+            copy of the frames is made either way).
 
     Returns:
         The check result (value: median distance in m over usable frames) and JSON-able metrics.
     """
     depth = np.asarray(depth)
+    rows = np.arange(depth.shape[0] if depth.ndim else 0) if rows is None else np.asarray(rows)  # (T,)
     pts = np.asarray(gripper_points_base, dtype=float)  # (T, 3)
     K = np.asarray(K, dtype=float)
-    if depth.ndim != 3 or pts.shape != (depth.shape[0], 3):
+    if depth.ndim != 3 or pts.shape != (rows.shape[0], 3):
         raise ValueError(f"depth {depth.shape} must be (T, H, W) and gripper points {pts.shape} (T, 3)")
     T_cam_base = np.linalg.inv(np.asarray(T_base_camera, dtype=float))  # (4, 4)
     p_cam = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]  # (T, 3)
     errors: list[float] = []
     skipped = {"outside": 0, "hole": 0}
-    for t in range(depth.shape[0]):
-        err, why = depth_at_projection(depth[t], K, p_cam[t], params, surface_offset_m)
+    for t in range(rows.shape[0]):
+        err, why = depth_at_projection(depth[rows[t]], K, p_cam[t], params, surface_offset_m)
         if err is None:
             skipped[why] += 1
         else:
             errors.append(err)
     n = len(errors)
     metrics: dict[str, Any] = {
-        "frames_total": int(depth.shape[0]),
+        "frames_total": int(rows.shape[0]),
         "frames_used": n,
         "frames_skipped_outside": skipped["outside"],
         "frames_skipped_hole": skipped["hole"],
@@ -328,7 +335,7 @@ def depth_fk_check(
     median, p90 = float(np.median(errors)), float(np.percentile(errors, 90))
     metrics.update(median_m=median, p90_m=p90)
     passed = median <= thr
-    detail = f"median FK-to-depth distance {fmt(median)} m (p90 {fmt(p90)} m) over {n}/{depth.shape[0]} frames"
+    detail = f"median FK-to-depth distance {fmt(median)} m (p90 {fmt(p90)} m) over {n}/{rows.shape[0]} frames"
     if not passed:
         detail += (
             "; the depth surface is not where FK puts the gripper: check T_base_camera, the intrinsics, "

@@ -156,19 +156,32 @@ def ee_speed(robot: RobotModel, q: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.gradient(p, t, axis=0), axis=1) if len(t) > 1 else np.zeros(len(t))
 
 
-def image_motion(frames: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: Frames turned grey at a time by :func:`image_motion`: the float32 copy of a minute's 256 px
+#: frames was 0.5 GB, the stage's peak.
+MOTION_FRAMES = 32
+
+
+def image_motion(frames: np.ndarray, t_ns: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Mean absolute grey-level change between consecutive frames, at the midpoint of their times.
 
+    Made :data:`MOTION_FRAMES` frames at a time (each pair's value is its own: the same as over
+    the whole stack at once).
+
     Args:
-        frames: (F, H, W, 3) uint8 RGB, in time order.
-        t_ns: (F,) int64 capture times.
+        frames: (N, H, W, 3) uint8 RGB.
+        t_ns: (F,) int64 capture times of the frames compared.
+        rows: (F,) the frames compared, in time order (default: all N in order).
 
     Returns:
         ``(mid_ns (F-1,), motion (F-1,))`` in grey levels per second (the change over each pair's time).
     """
-    grey = frames.astype(np.float32).mean(axis=3)  # (F, H, W)
+    rows = np.arange(frames.shape[0]) if rows is None else np.asarray(rows)
+    diffs = np.zeros(max(rows.shape[0] - 1, 0), np.float32)  # (F-1,) mean |grey change| per pair
+    for s in range(0, diffs.shape[0], MOTION_FRAMES):
+        grey = frames[rows[s : s + MOTION_FRAMES + 1]].astype(np.float32).mean(axis=3)  # (<=B+1, H, W)
+        diffs[s : s + MOTION_FRAMES] = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2))
     dt = np.maximum(np.diff(t_ns).astype(np.float64), 1.0) / NS_PER_S  # (F-1,) frames are not evenly spaced
-    motion = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2)) / dt  # (F-1,) grey levels per second
+    motion = diffs / dt  # (F-1,) grey levels per second
     mid = t_ns[:-1] + (t_ns[1:] - t_ns[:-1]) // 2  # (F-1,)
     return mid, motion.astype(np.float64)
 
@@ -244,7 +257,8 @@ def _marker_checks(
 ) -> None:
     """``ee_projection.<camera>``, and for a static camera ``joint_offset.<camera>``; keeps what later checks reuse."""
     t_ns, valid = frame_times_ns(aligned, name)
-    frames = aligned.observations[name].data[valid]  # (F, H, W, 3)
+    data = aligned.observations[name].data
+    frames = data if valid.all() else data[valid]  # (F, H, W, 3); every step's frame valid: no copy of them
     q = joints_at(aligned, t_ns[valid])  # (F, n)
     T_base_ee, marker_base = _marker(robot, q, center)
     fixed = cam.T_base_camera if cam.mount.value == "static" else cam.T_ee_camera
@@ -305,7 +319,9 @@ def _depth_checks(
     K, T_cam = np.asarray(cam.K), np.asarray(cam.T_base_camera, dtype=np.float64)
     depth = aligned.observations[name].data
     key = f"{Check.DEPTH_FK.value}.{name}"
-    checks[key], metrics[key] = depth_fk_check(depth[valid], K, T_cam, marker_base, p.geometry, surface_offset_m=radius)
+    checks[key], metrics[key] = depth_fk_check(
+        depth, K, T_cam, marker_base, p.geometry, surface_offset_m=radius, rows=np.flatnonzero(valid)
+    )
     if color in seen_by:
         source = f"{color} marker back-projected with {name}"
         key = f"{Check.JOINT_EE_VELOCITY.value}.{name}"
@@ -357,7 +373,7 @@ def _camera_lags(
             if frame_steps.size < 3:
                 continue
             t_ns, _ = frame_times_ns(aligned, name)
-            cam_ns, cam_motion = image_motion(aligned.observations[name].data[frame_steps], t_ns[frame_steps])
+            cam_ns, cam_motion = image_motion(aligned.observations[name].data, t_ns[frame_steps], frame_steps)
             act_ns, act_motion = cmd_ns, ee_speed(robot, q_cmd, cmd_ns)
         key = f"{Check.CAMERA_ACTION_LAG.value}.{name}"
         checks[key], metrics[key] = camera_action_lag_check(
@@ -431,7 +447,7 @@ def _velocity_check(
 ) -> tuple[CheckResult, dict[str, Any]]:
     """``J(q) qd`` at the marker vs the seen marker's motion between consecutive frames (depth back-projected)."""
     steps, seen, t_ns = frames  # (F,), (F, 2), (F,) distinct frames of the colour camera
-    track = marker_track_from_depth(seen, depth[steps], K, T_cam, p.geometry, surface_offset_m=radius)  # (F, 3)
+    track = marker_track_from_depth(seen, depth, K, T_cam, p.geometry, surface_offset_m=radius, rows=steps)  # (F, 3)
     dt = np.diff(t_ns).astype(np.float64) / NS_PER_S  # (F-1,)
     v_obs = np.diff(track, axis=0) / np.where(dt > 0, dt, np.nan)[:, None]  # (F-1, 3) NaN where a side is missing
     v_obs[dt > MAX_TRACK_GAP_S] = np.nan

@@ -20,6 +20,7 @@ HDF5 export's), so that a chunk is always ``compress(frame, level)``.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import deflate as libdeflate
@@ -164,8 +165,56 @@ def _chunk_offsets(ds: h5py.Dataset) -> list[tuple[int, ...]] | None:
     return offsets
 
 
-def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
-    """The dataset read chunk by chunk (None when it is not gzip-only or a chunk does not inflate)."""
+def read_blocks(ds: h5py.Dataset, rows: int) -> Iterator[np.ndarray]:
+    """``ds[a:b]`` for consecutive slabs of samples along the first axis, each inflated by libdeflate.
+
+    :func:`read_array`'s values a slab at a time, so a stream can be consumed without ever being
+    whole in memory. A slab is ``rows`` samples, or whole chunks of them when a chunk holds more
+    (each chunk is inflated once); one that cannot be read so is h5py's ``ds[a:b]``, which fails
+    as h5py fails. The slabs are inflated into one buffer: each is valid until the next is asked
+    for (fresh pages cost more than the copy here: a new slab each time faulted in as many pages
+    as the whole stream).
+    """
+    n = int(ds.shape[0]) if ds.ndim else 0
+    step = max(int(rows), 1)
+    offsets = _chunk_offsets(ds) if _gzip_only(ds) else None
+    by_slab: dict[int, list[tuple[int, ...]]] = {}
+    if offsets is not None and ds.chunks is not None and ds.chunks[0] > 0:
+        step = -(-step // ds.chunks[0]) * ds.chunks[0]  # whole chunks
+        for offset in offsets:
+            by_slab.setdefault(offset[0] // step, []).append(offset)
+    buffer: np.ndarray | None = None
+    for lo in range(0, n, step):
+        hi = min(lo + step, n)
+        fast = None
+        if offsets is not None:
+            if buffer is None:
+                buffer = _slab_buffer(ds, min(step, n))
+            fast = None if buffer is None else _inflated(ds, by_slab.get(lo // step, []), lo, hi, buffer[: hi - lo])
+        yield ds[lo:hi] if fast is None else fast
+
+
+def _slab_buffer(ds: h5py.Dataset, rows: int) -> np.ndarray | None:
+    dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
+    try:
+        return np.empty((rows, *ds.shape[1:]), dtype)
+    except ValueError:  # larger than numpy can index: h5py's read says what is wrong
+        return None
+
+
+def _inflated(
+    ds: h5py.Dataset,
+    offsets: list[tuple[int, ...]] | None = None,
+    lo: int = 0,
+    hi: int | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """``ds[lo:hi]`` read chunk by chunk (None when it is not gzip-only or a chunk does not inflate).
+
+    ``offsets``: the offsets of the dataset's chunks in the slab (:func:`_chunk_offsets`), when the
+    caller has them; ``lo`` is then a multiple of the chunks' first dimension. ``out``: the array
+    to fill (the slab's shape, the dtype h5py reads), else a new one.
+    """
     if not _gzip_only(ds):
         return None
     chunk, shape = tuple(ds.chunks), tuple(ds.shape)
@@ -175,17 +224,23 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
     # which pybind11 libraries such as Open3D refuse)
     dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
     size = math.prod(chunk) * dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
-    offsets = _chunk_offsets(ds)
+    offsets = _chunk_offsets(ds) if offsets is None else offsets
     if offsets is None:  # a damaged chunk index: h5py's own read raises its error
         return None
-    grid = math.prod(-(-s // c) for s, c in zip(shape, chunk, strict=True))
+    hi = shape[0] if hi is None else hi
+    slab = (hi - lo, *shape[1:])
+    grid = math.prod(-(-s // c) for s, c in zip(slab, chunk, strict=True))  # chunks in the slab
     try:
-        out = np.empty(shape, dtype) if len(offsets) == grid else np.full(shape, ds.fillvalue, dtype)
+        out = np.empty(slab, dtype) if out is None else out
     except ValueError:  # larger than numpy can index
         return None
+    if len(offsets) != grid:  # chunks never written hold the fill value
+        out[...] = ds.fillvalue
     for offset in offsets:
         if any(o >= s for o, s in zip(offset, shape, strict=True)):
             return None  # a chunk past the extent (a resized dataset): h5py knows what it holds
+        if offset[0] >= hi or offset[0] + chunk[0] <= lo:
+            continue  # not in this slab
         try:
             with phil:
                 mask, stored = ds.id.read_direct_chunk(offset)
@@ -201,9 +256,11 @@ def _inflated(ds: h5py.Dataset) -> np.ndarray | None:
         if len(data) != size:
             return None
         block = np.frombuffer(data, dtype).reshape(chunk)
-        where = tuple(slice(o, min(o + c, s)) for o, c, s in zip(offset, chunk, shape, strict=True))
+        where = [slice(o, min(o + c, s)) for o, c, s in zip(offset, chunk, shape, strict=True)]
+        first = slice(max(where[0].start, lo), min(where[0].stop, hi))  # the chunk's rows in the slab
+        src = (slice(first.start - offset[0], first.stop - offset[0]), *(slice(0, w.stop - w.start) for w in where[1:]))
         try:
-            out[where] = block[tuple(slice(0, w.stop - w.start) for w in where)]
+            out[(slice(first.start - lo, first.stop - lo), *where[1:])] = block[src]
         except ValueError:  # an offset off the chunk grid (a corrupt chunk index)
             return None
     return out

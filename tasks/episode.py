@@ -7,7 +7,16 @@ from typing import Any
 
 import numpy as np
 
+from tasks.frame_summary import FrameSummary, summarize_frames
 from tasks.vocab import StreamKind
+
+#: The force-torque stream: 2-D like a vector stream, whatever its sensor's layout.
+FT_STREAM = "force_torque"
+
+
+def is_frame_stream(name: str, ndim: int) -> bool:
+    """Whether a stream of decoded ``ndim`` is camera or depth frames (gathered frame by frame, not kept native)."""
+    return ndim > 2 and name != FT_STREAM
 
 
 @dataclass(frozen=True)
@@ -17,14 +26,20 @@ class Stream:
     Images are always uint8 RGB ``(N, H, W, 3)`` after reading (BGR and PNG/JPEG are
     converted by the reader, which records the source form in ``attrs``); depth stays
     uint16 ``(N, H, W)`` in sensor units until alignment applies ``depth_scale``.
+
+    A camera or depth stream read for one build may hold only some of its frames: ``rows`` then
+    names the arrival-order samples ``data`` holds (those alignment takes), and ``summary`` is
+    made of every frame. ``len`` is always the number of samples (of ``timestamps_ns``).
     """
 
     name: str
     kind: StreamKind
-    data: np.ndarray  # (N, ...) first axis = samples
+    data: np.ndarray  # (N, ...) first axis = samples; (K, ...) the samples ``rows`` names
     timestamps_ns: np.ndarray  # (N,) int64 host receive time
     device_timestamps_ns: np.ndarray | None = None  # (N,) int64 sensor clock, optional
     attrs: dict[str, Any] = field(default_factory=dict)  # units, frame, rate_hz, names, ...
+    rows: np.ndarray | None = None  # (K,) int64 increasing arrival rows ``data`` holds; None: all N
+    summary: FrameSummary | None = None  # of all N frames, when the reader made it
 
     @property
     def rate_hz(self) -> float | None:
@@ -33,7 +48,15 @@ class Stream:
         return float(rate) if rate is not None else None
 
     def __len__(self) -> int:
-        return int(self.data.shape[0])
+        return int(self.timestamps_ns.shape[0])
+
+    def frame_summary(self) -> FrameSummary:
+        """The summary of every frame: the reader's, else made of ``data`` (which then holds them all)."""
+        if self.summary is not None:
+            return self.summary
+        if self.rows is not None:
+            raise ValueError(f"stream {self.name!r} holds {self.rows.shape[0]} of its frames and no summary of them")
+        return summarize_frames(self.data)
 
 
 @dataclass(frozen=True)

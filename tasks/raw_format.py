@@ -11,8 +11,9 @@ from __future__ import annotations
 import io
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +24,9 @@ import numpy as np
 from PIL import Image
 
 from tasks.atomic import atomic_path
-from tasks.deflate import read_array
-from tasks.episode import RawEpisode, Stream
+from tasks.deflate import read_array, read_blocks
+from tasks.episode import RawEpisode, Stream, is_frame_stream
+from tasks.frame_summary import FrameSummary, joined_summaries, summarize_frames
 from tasks.vocab import ID_PATTERN, META_REQUIRED, RAW_FORMAT, Check, ColorOrder, Encoding, StreamKind
 
 
@@ -75,9 +77,21 @@ def decode_frame(data: bytes, encoding: Encoding) -> np.ndarray:
     return iio.imread(io.BytesIO(data), extension=f".{encoding.value}")
 
 
-def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) -> np.ndarray:
-    """Decode a (N,) array of PNG/JPEG byte blobs into (N, H, W, C) uint8, each frame into its place in the stack."""
+def _decode_frames(
+    path: Path, key: str, blobs: np.ndarray, encoding: Encoding, rows: np.ndarray | None
+) -> tuple[np.ndarray, FrameSummary]:
+    """Decode (N,) PNG/JPEG byte blobs: the ``rows`` frames (all when None) and the summary of every frame.
+
+    The kept frames form a (K, H, W[, C]) uint8 stack, each decoded into its place (an alpha
+    channel dropped). Every frame is decoded and checked, its summary made as it is.
+    """
+    n = len(blobs)
+    keep = np.arange(n) if rows is None else rows
+    slot = np.full(n, -1, np.int64)  # (N,) place in the stack of each kept frame, -1: not kept
+    slot[keep] = np.arange(keep.shape[0])
     frames: np.ndarray | None = None
+    block: np.ndarray | None = None  # the last FRAME_BLOCK frames decoded, summarised together
+    parts: list[FrameSummary] = []
     for i, blob in enumerate(blobs):
         try:
             img = decode_frame(np.asarray(blob, dtype=np.uint8).tobytes(), encoding)
@@ -85,16 +99,67 @@ def _decode_frames(path: Path, key: str, blobs: np.ndarray, encoding: Encoding) 
             raise RawEpisodeError(
                 path, Check.READABLE, [f"{key}[{i}]: cannot decode {encoding.value} frame ({exc}); re-export it"]
             ) from exc
+        if img.ndim == 3 and img.shape[-1] == 4:
+            img = img[..., :3]  # PNG with alpha: the contract has no alpha channel
         if frames is None:
-            frames = np.empty((len(blobs), *img.shape), img.dtype)
+            frames = np.empty((keep.shape[0], *img.shape), img.dtype)
+            block = None if rows is None else np.empty((min(FRAME_BLOCK, n), *img.shape), img.dtype)
         elif img.shape != frames.shape[1:] or img.dtype != frames.dtype:
             first, this = f"{tuple(frames.shape[1:])} {frames.dtype}", f"{img.shape} {img.dtype}"
             raise RawEpisodeError(
                 path, Check.READABLE, [f"{key}: frames have different sizes: [0] is {first}, [{i}] is {this}"]
             )
-        frames[i] = img
-    return frames if frames is not None else np.zeros((0, 0, 0, 3), np.uint8)
+        if slot[i] >= 0:
+            frames[slot[i]] = img
+        if block is not None:
+            block[i % FRAME_BLOCK] = img
+            if i % FRAME_BLOCK == FRAME_BLOCK - 1 or i == n - 1:
+                parts.append(summarize_frames(block[: i % FRAME_BLOCK + 1]))
+    if frames is None:
+        return np.zeros((0, 0, 0, 3), np.uint8), joined_summaries([])
+    if rows is None:  # the stack holds every frame: summarised where it is
+        parts = [summarize_frames(frames[t : t + FRAME_BLOCK]) for t in range(0, n, FRAME_BLOCK)]
+    return frames, joined_summaries(parts)
 
+
+def _read_frames(path: Path, key: str, dset: h5py.Dataset, rows: np.ndarray | None) -> tuple[np.ndarray, FrameSummary]:
+    """A raw (N, H, W[, C]) frame stack: the ``rows`` frames (all when None) and the summary of every frame.
+
+    Read :data:`FRAME_BLOCK` frames at a time (libdeflate), so only the kept frames and one block
+    are ever in memory; an alpha channel is dropped.
+    """
+    _check_type(path, key, dset.id.get_type())
+    alpha = dset.ndim == 4 and dset.shape[-1] == 4
+    parts: list[FrameSummary] = []
+    try:
+        if rows is None:
+            data = read_array(dset)
+            data = np.ascontiguousarray(data[..., :3]) if alpha else data
+            for t in range(0, data.shape[0], FRAME_BLOCK):
+                parts.append(summarize_frames(data[t : t + FRAME_BLOCK]))
+            return data, joined_summaries(parts)
+        data = None
+        lo = held = 0
+        for block in read_blocks(dset, FRAME_BLOCK):  # (one buffer, refilled)
+            block = block[..., :3] if alpha else block
+            if data is None:  # the dtype as read
+                data = np.empty((rows.shape[0], *block.shape[1:]), block.dtype)
+            parts.append(summarize_frames(block))
+            hi = lo + block.shape[0]
+            take = rows[(rows >= lo) & (rows < hi)] - lo
+            np.take(block, take, axis=0, out=data[held : held + take.shape[0]], mode="clip")  # (in range)
+            lo, held = hi, held + take.shape[0]
+    except MemoryError as exc:  # a corrupt dataspace can claim terabytes
+        raise RawEpisodeError(
+            path, Check.READABLE, [f"{key} claims shape {dset.shape}, too large to read; re-copy it from the rig"]
+        ) from exc
+    if data is None:  # no frames
+        data = np.zeros((0, *dset.shape[1:-1], 3) if alpha else (0, *dset.shape[1:]), dset.dtype)
+    return data, joined_summaries(parts)
+
+
+#: Frames of a raw stack read (and summarised) at a time by :func:`_read_frames`.
+FRAME_BLOCK = 32
 
 #: Frames converted per OpenCV call by :func:`bgr_to_rgb` in place.
 BGR_FRAMES = 64
@@ -217,8 +282,8 @@ def _check_attrs(path: Path, key: str, attrs: dict[str, Any]) -> Encoding:
     return Encoding(encoding)
 
 
-def _read_data(path: Path, key: str, dset: h5py.Dataset, encoding: Encoding, n: int) -> np.ndarray:
-    """The ``n`` samples of a stream's data, decoded; layout and length checked before anything is read."""
+def _check_data(path: Path, key: str, dset: h5py.Dataset, encoding: Encoding, n: int) -> None:
+    """A stream's data layout and length, checked before anything of it is read."""
     if encoding != Encoding.RAW and dset.ndim != 1:
         raise RawEpisodeError(
             path, Check.READABLE, [f"{key} must be (N,) {encoding.value} blobs, got shape {dset.shape}"]
@@ -234,14 +299,21 @@ def _read_data(path: Path, key: str, dset: h5py.Dataset, encoding: Encoding, n: 
         )
     if dset.shape[0] != n:
         raise RawEpisodeError(path, Check.READABLE, [f"{key} has {dset.shape[0]} samples but timestamps_ns has {n}"])
-    if encoding != Encoding.RAW:
-        return _decode_frames(path, key, _read(path, key, dset), encoding)
-    if n > 0 and dset.size == 0:
+    if encoding == Encoding.RAW and n > 0 and dset.size == 0:
         raise RawEpisodeError(path, Check.READABLE, [f"{key} has {n} samples of shape {dset.shape[1:]}: no values"])
-    return np.asarray(_read(path, key, dset))
 
 
-def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> Stream:
+@dataclass(frozen=True)
+class _Header:
+    """A stream's timestamps and attributes, read before its data (the timeline can be known first)."""
+
+    key: str
+    data: h5py.Dataset
+    encoding: Encoding
+    stream: Stream  # its data an (N, 0) placeholder
+
+
+def _read_header(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> _Header:
     key = f"/{kind.value}/{name}"
     data_set = _dataset(path, group, key, "data")
     ts = _timestamps(path, f"{key}/timestamps_ns", _dataset(path, group, key, "timestamps_ns"))
@@ -254,13 +326,36 @@ def _read_stream(path: Path, group: h5py.Group, kind: StreamKind, name: str) -> 
             raise RawEpisodeError(
                 path, Check.READABLE, [f"{dev_key} has {dev.shape[0]} samples, timestamps_ns {ts.shape[0]}"]
             )
-    data = _read_data(path, f"{key}/data", data_set, _check_attrs(path, key, attrs), ts.shape[0])
-    if data.ndim == 4 and data.shape[-1] == 4:
-        data = data[..., :3]  # PNG with alpha: the contract has no alpha channel
-    if attrs.get("color_order", ColorOrder.RGB.value) == ColorOrder.BGR.value and data.ndim == 4:
+    encoding = _check_attrs(path, key, attrs)
+    placeholder = np.zeros((ts.shape[0], 0), np.uint8)
+    stream = Stream(name=name, kind=kind, data=placeholder, timestamps_ns=ts, device_timestamps_ns=dev, attrs=attrs)
+    return _Header(key=key, data=data_set, encoding=encoding, stream=stream)
+
+
+def _read_stream(path: Path, header: _Header, rows: np.ndarray | None) -> Stream:
+    """The stream's data decoded; a camera or depth stream's only at ``rows`` (all when None), with its summary."""
+    stream, key, dset = header.stream, f"{header.key}/data", header.data
+    n = len(stream)
+    _check_data(path, key, dset, header.encoding, n)
+    frames = is_frame_stream(stream.name, 3 if header.encoding != Encoding.RAW else dset.ndim)
+    rows = rows if frames else None
+    if rows is not None:
+        rows = np.unique(np.asarray(rows, np.int64))  # (K,) increasing
+        if rows.size and (rows[0] < 0 or rows[-1] >= n):
+            raise ValueError(f"{key}: rows to keep must lie in [0, {n}), got {rows[0]}..{rows[-1]}")
+    summary = None
+    if header.encoding != Encoding.RAW:
+        data, summary = _decode_frames(path, key, _read(path, key, dset), header.encoding, rows)
+    elif frames:
+        data, summary = _read_frames(path, key, dset, rows)
+    else:
+        data = np.asarray(_read(path, key, dset))
+    if not frames:
+        summary = None  # (an encoded stream named force_torque: align refuses its shape)
+    if stream.attrs.get("color_order", ColorOrder.RGB.value) == ColorOrder.BGR.value and data.ndim == 4:
         data = bgr_to_rgb(data, in_place=True)  # OpenCV rigs write BGR; the pipeline is RGB everywhere
     data = np.ascontiguousarray(data)
-    return Stream(name=name, kind=kind, data=data, timestamps_ns=ts, device_timestamps_ns=dev, attrs=attrs)
+    return replace(stream, data=data, rows=rows, summary=summary)
 
 
 def _read_metadata(path: Path, f: h5py.File) -> dict[str, Any]:
@@ -334,8 +429,18 @@ def read_episode_header(path: Path) -> tuple[dict[str, Any], str]:
         return meta, str(_attrs(path, "root", f).get("language_instruction", ""))
 
 
-def read_raw_episode(path: Path) -> RawEpisode:
-    """Read a raw episode file; raise RawEpisodeError for anything that makes it unusable."""
+#: What a build keeps of a raw episode's camera and depth streams: given the episode with its streams'
+#: timestamps and attributes (their data an (N, 0) placeholder), the arrival rows to keep of each
+#: stream it names (a stream it does not name, and every stream when it returns None, is kept whole).
+KeepFrames = Callable[[RawEpisode], Mapping[str, np.ndarray] | None]
+
+
+def read_raw_episode(path: Path, keep: KeepFrames | None = None) -> RawEpisode:
+    """Read a raw episode file; raise RawEpisodeError for anything that makes it unusable.
+
+    ``keep``: the frames of each camera and depth stream to hold (:data:`KeepFrames`); every frame is
+    still decoded and checked, and its :class:`~tasks.episode.FrameSummary` made, whatever is kept.
+    """
     with _readable(path):
         with h5py.File(path, "r") as f:
             root_attrs = _attrs(path, "root", f)
@@ -344,8 +449,8 @@ def read_raw_episode(path: Path) -> RawEpisode:
                 raise RawEpisodeError(path, Check.READABLE, [f"root attr 'format' is {fmt!r}, expected '{RAW_FORMAT}'"])
             meta = _read_metadata(path, f)
             eid = check_episode_id(path, meta)
-            streams: dict[StreamKind, dict[str, Stream]] = {StreamKind.OBSERVATION: {}, StreamKind.ACTION: {}}
-            for kind, found in streams.items():
+            headers: dict[StreamKind, dict[str, _Header]] = {StreamKind.OBSERVATION: {}, StreamKind.ACTION: {}}
+            for kind, found in headers.items():
                 if kind.value not in f:
                     continue
                 for name, group in f[kind.value].items():
@@ -356,16 +461,27 @@ def read_raw_episode(path: Path) -> RawEpisode:
                             [f"/{kind.value} has a stream named {name!r}, not UTF-8; re-copy it from the rig"],
                         )
                     if isinstance(group, h5py.Group):
-                        found[name] = _read_stream(path, group, kind, name)
-            instruction = root_attrs.get("language_instruction", "")
-    return RawEpisode(
-        episode_id=eid,
-        source=str(path),
-        metadata=meta,
-        language_instruction=str(instruction),
-        observations=streams[StreamKind.OBSERVATION],
-        actions=streams[StreamKind.ACTION],
-    )
+                        found[name] = _read_header(path, group, kind, name)
+            instruction = str(root_attrs.get("language_instruction", ""))
+
+            def episode(streams: dict[StreamKind, dict[str, Stream]]) -> RawEpisode:
+                return RawEpisode(
+                    episode_id=eid,
+                    source=str(path),
+                    metadata=meta,
+                    language_instruction=instruction,
+                    observations=streams[StreamKind.OBSERVATION],
+                    actions=streams[StreamKind.ACTION],
+                )
+
+            timeline = episode({k: {n: h.stream for n, h in hs.items()} for k, hs in headers.items()})
+            rows = (keep(timeline) if keep is not None else None) or {}
+            streams = {
+                kind: {n: _read_stream(path, h, rows.get(n) if kind is StreamKind.OBSERVATION else None)
+                       for n, h in hs.items()}
+                for kind, hs in headers.items()
+            }  # fmt: skip
+    return episode(streams)
 
 
 def _encode_frames(data: np.ndarray, encoding: Encoding) -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from tasks.config import ValidationConfig
-from tasks.episode import RawEpisode, Stream
+from tasks.episode import FT_STREAM, RawEpisode, Stream, is_frame_stream
 from tasks.modality_spec import ModalitySpec
 from tasks.validate_timing import (
     REFERENCE_STREAM,
@@ -64,7 +64,6 @@ __all__ = [
 STAGE_VERSION = 1
 
 #: The force-torque stream the saturation check reads (contract 1.1 stream table).
-FT_STREAM = "force_torque"
 
 _FT_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 
@@ -159,7 +158,11 @@ def check_finite(raw: RawEpisode, cfg: ValidationConfig) -> CheckOutcome:
     for label, stream in _labelled(raw):
         if not np.issubdtype(stream.data.dtype, np.floating):
             continue  # integer images and depth cannot hold NaN
-        counts[label] = n = int(stream.data.size - np.count_nonzero(np.isfinite(stream.data)))
+        if is_frame_stream(stream.name, stream.data.ndim):  # every frame's count, also of frames not held
+            n = int(stream.frame_summary().nonfinite.sum())
+        else:
+            n = int(stream.data.size - np.count_nonzero(np.isfinite(stream.data)))
+        counts[label] = n
         if n > cfg.max_nonfinite:
             problems.append(
                 f"{label}: {n} NaN/inf values in {len(stream)} samples; find where the recorder or "
@@ -194,7 +197,7 @@ def check_black_frames(raw: RawEpisode, spec: ModalitySpec, cfg: ValidationConfi
     for name, stream in raw.observations.items():
         if len(stream) == 0 or modality_kind(name, stream, spec) is not ModalityKind.RGB:
             continue
-        means = stream.data.reshape(len(stream), -1).mean(axis=1)  # (N,) mean intensity per frame
+        means = stream.frame_summary().mean  # (N,) mean intensity per frame
         black = means <= cfg.black_frame_max_mean  # (N,)
         run, start = _longest_run(black)
         summary[name] = {"black": int(black.sum()), "longest_run": run}
@@ -262,10 +265,6 @@ def check_ft_saturation(raw: RawEpisode, cfg: ValidationConfig, ft_range: Sequen
     return CheckOutcome(result(False, fraction, detail), metrics)
 
 
-#: Depth frames counted at a time by :func:`depth_completion`.
-COUNT_FRAMES = 64
-
-
 def depth_completion(raw: RawEpisode, spec: ModalitySpec) -> dict[str, np.ndarray]:
     """Per depth stream, the fraction of pixels with a return (non-zero) in each frame.
 
@@ -280,12 +279,8 @@ def depth_completion(raw: RawEpisode, spec: ModalitySpec) -> dict[str, np.ndarra
         if len(stream) == 0:
             out[name] = np.zeros(0, dtype=np.float64)  # (0,) reshape(0, -1) cannot infer a width
             continue
-        flat = stream.data.reshape(len(stream), -1)  # (N, H*W)
-        # a slice of frames at a time: count_nonzero along an axis makes a bool copy of what it counts
-        counts = np.concatenate(
-            [np.count_nonzero(flat[t : t + COUNT_FRAMES], axis=1) for t in range(0, len(flat), COUNT_FRAMES)]
-        )
-        out[name] = counts.astype(np.float64) / max(flat.shape[1], 1)  # (N,)
+        pixels = int(np.prod(stream.data.shape[1:], dtype=np.int64))  # H*W
+        out[name] = stream.frame_summary().nonzero.astype(np.float64) / max(pixels, 1)  # (N,)
     return out
 
 

@@ -293,3 +293,24 @@ def test_marker_track_back_projects_pixel_and_depth():
     assert np.isnan(track[1]).all()
     gone = marker_track_from_depth(np.full((1, 2), np.nan), depth[:1], K, T_BASE_CAM, P)
     assert np.isnan(gone).all()
+
+
+def test_rows_of_a_depth_stack_give_what_a_copy_of_those_frames_gives():
+    """The consistency stage passes the aligned stack and the frames' rows, not a copy of the frames."""
+    depth = _plane(12)
+    for t in range(12):
+        depth[t] *= 1.0 + 0.01 * t  # each frame its own plane
+    depth[4, 20:40, 20:40] = 0.0
+    rows = np.array([1, 4, 7, 11, 9])
+    pts = _to_base([_ray(u, v) for u, v in PIXELS[:5]])
+    copied = depth_fk_check(depth[rows], K, T_BASE_CAM, pts, GeometryParams(min_depth_frames=1))
+    by_rows = depth_fk_check(depth, K, T_BASE_CAM, pts, GeometryParams(min_depth_frames=1), rows=rows)
+    assert by_rows[0] == copied[0] and by_rows[1] == copied[1] and by_rows[1]["frames_total"] == 5
+    assert by_rows[1]["frames_skipped_hole"] == 1  # frame 4's hole, where PIXELS[1] lands
+    seen = np.array(PIXELS[:5], dtype=float)
+    np.testing.assert_array_equal(
+        marker_track_from_depth(seen, depth, K, T_BASE_CAM, P, rows=rows),
+        marker_track_from_depth(seen, depth[rows], K, T_BASE_CAM, P),
+    )
+    with pytest.raises(ValueError, match="gripper points"):
+        depth_fk_check(depth, K, T_BASE_CAM, pts, P, rows=rows[:3])

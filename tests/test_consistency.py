@@ -113,6 +113,26 @@ def test_image_motion_is_per_second_and_image_speed_tracks_pixels():
     mid, motion = image_motion(frames, t)
     np.testing.assert_array_equal(mid, [50_000_000, 200_000_000])
     np.testing.assert_allclose(motion, [100.0, 100.0])  # grey levels per second, the gap does not double it
+    mid, motion = image_motion(np.concatenate([frames[:1], frames]), t, rows=np.array([1, 2, 3]))
+    np.testing.assert_allclose(motion, [100.0, 100.0])
     uv = np.array([[0.0, 0.0], [3.0, 4.0], [np.nan, np.nan]])
     mid, speed = image_speed(uv, t)
     assert speed[0] == pytest.approx(50.0) and np.isnan(speed[1])
+
+
+def test_image_motion_made_a_few_frames_at_a_time_is_the_whole_stacks():
+    """MOTION_FRAMES frames are turned grey at a time: every pair's value as over the whole stack at once."""
+    import numpy as np
+
+    from tasks.consistency import MOTION_FRAMES, image_motion
+    from tasks.vocab import NS_PER_S
+
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 255, (3 * MOTION_FRAMES + 5, 24, 32, 3), dtype=np.uint8)
+    rows = np.sort(rng.choice(frames.shape[0], 2 * MOTION_FRAMES + 9, replace=False))
+    t = np.cumsum(rng.integers(30, 40, rows.shape[0])) * 1_000_000
+    grey = frames[rows].astype(np.float32).mean(axis=3)  # the stack at once, as before
+    whole = np.abs(np.diff(grey, axis=0)).mean(axis=(1, 2)) / (np.diff(t).astype(np.float64) / NS_PER_S)
+    mid, motion = image_motion(frames, t, rows)
+    np.testing.assert_array_equal(motion, whole)
+    assert motion.dtype == np.float64 and mid.shape == (rows.shape[0] - 1,)

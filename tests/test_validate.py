@@ -697,17 +697,22 @@ def test_depth_completion_per_frame_and_summary():
     assert set(depth_completion(make_episode(depth_primary=None), SPEC)) == set()
 
 
-def test_depth_completion_counted_in_slices_of_frames_is_the_whole_stack_count():
-    from tasks.validate import COUNT_FRAMES
+def test_depth_completion_from_a_summary_made_in_blocks_is_the_whole_stack_count():
+    """The reader summarises a stack FRAME_BLOCK frames at a time: the same completion as counted over the stack."""
+    from tasks.frame_summary import joined_summaries, summarize_frames
+    from tasks.raw_format import FRAME_BLOCK
 
-    n = 2 * COUNT_FRAMES + 3
+    n = 2 * FRAME_BLOCK + 3
     data = np.random.default_rng(5).integers(0, 3, size=(n, 4, 5), dtype=np.uint16)  # ~1/3 of pixels 0
-    data[COUNT_FRAMES] = 0
+    data[FRAME_BLOCK] = 0
     stamps = np.arange(n, dtype=np.int64) * 33_000_000
-    depth = dataclasses.replace(stream_of("depth_primary"), data=data, timestamps_ns=stamps)
-    completion = depth_completion(make_episode(depth_primary=depth), SPEC)["depth_primary"]
-    np.testing.assert_array_equal(completion, (data != 0).sum(axis=(1, 2)) / 20.0)
-    assert completion[COUNT_FRAMES] == 0.0
+    blocks = joined_summaries([summarize_frames(data[t : t + FRAME_BLOCK]) for t in range(0, n, FRAME_BLOCK)])
+    whole = dataclasses.replace(stream_of("depth_primary"), data=data, timestamps_ns=stamps)
+    kept = dataclasses.replace(whole, data=data[[0, 9]], rows=np.array([0, 9]), summary=blocks)
+    for depth in (whole, kept):
+        completion = depth_completion(make_episode(depth_primary=depth), SPEC)["depth_primary"]
+        np.testing.assert_array_equal(completion, (data != 0).sum(axis=(1, 2)) / 20.0)
+        assert completion[FRAME_BLOCK] == 0.0
 
 
 def test_timeline_of_exactly_the_minimum_passes():
