@@ -1,4 +1,4 @@
-"""Benchmark: the per-episode stages' peak memory on a long episode, against session 20's chain.
+"""Benchmark: the per-episode stages' peak memory on a long episode, against holding every raw frame.
 
 A real rig's demonstration can last a minute or more (1,800 frames per camera at 30 Hz); the
 simulator's last a few seconds. This simulates one episode of ``--seconds`` (its motion slowed to
@@ -7,7 +7,8 @@ no Prefect), each run in a fresh process, printing the process's peak resident m
 - as the build runs them: the reader decodes every camera and depth frame, summarises each (for
   validation) and keeps only those on the control timeline (``flows.episode_stages._frames_align_takes``),
   about a third of a 30 Hz camera's at 10 Hz;
-- session 20's chain: every frame held until align (the reader given no frames to keep).
+- every frame held until align, as session 20's reader held them (the reader given no frames to
+  keep); the rest of the chain is the build's.
 Both give the same processed file (``tests/test_frames_kept.py`` pins it). Alternates, two rounds
 each; never asserts.
 
@@ -26,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-BASELINE = "session 20"
+BASELINE = "every frame held"
 
 
 def _run(root: str, out: str, variant: str) -> tuple[float, float, str]:
@@ -103,7 +104,7 @@ def main() -> None:
         base = statistics.median(mb for mb, _ in runs[BASELINE])
         for variant, rs in runs.items():
             mb, s = statistics.median(m for m, _ in rs), statistics.median(x for _, x in rs)
-            print(f"  {variant:12s} peak RSS {mb:6.0f} MB ({mb / base:4.2f}x {BASELINE}'s)  {s:5.2f} s")
+            print(f"  {variant:16s} peak RSS {mb:6.0f} MB ({mb / base:4.2f}x {BASELINE}'s)  {s:5.2f} s")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

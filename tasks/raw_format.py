@@ -342,7 +342,8 @@ def _read_stream(path: Path, header: _Header, rows: np.ndarray | None) -> Stream
     if rows is not None:
         rows = np.unique(np.asarray(rows, np.int64))  # (K,) increasing
         if rows.size and (rows[0] < 0 or rows[-1] >= n):
-            raise ValueError(f"{key}: rows to keep must lie in [0, {n}), got {rows[0]}..{rows[-1]}")
+            # the caller's mistake, not the file's (an IndexError is not turned into the file's READABLE)
+            raise IndexError(f"{key}: rows to keep must lie in [0, {n}), got {rows[0]}..{rows[-1]}")
     summary = None
     if header.encoding != Encoding.RAW:
         data, summary = _decode_frames(path, key, _read(path, key, dset), header.encoding, rows)

@@ -317,3 +317,10 @@ def test_a_corrupt_dataspace_is_the_same_clear_error_when_only_some_frames_are_k
     path.write_bytes(bytes(data))
     with pytest.raises(RawEpisodeError, match=r"rgb_primary/data claims shape \(60, 1, 1099511627776, 3\), too large"):
         read_raw_episode(path, keep=lambda t: {"rgb_primary": np.array([0, 3])})
+
+
+def test_rows_outside_the_stream_are_the_callers_mistake_not_the_files(tmp_path: Path):
+    path = tmp_path / "s" / "ep-0001.h5"
+    write_raw_episode(path, make_episode())
+    with pytest.raises(IndexError, match=r"rgb_primary/data: rows to keep must lie in \[0, 60\), got 0..60"):
+        read_raw_episode(path, keep=lambda t: {"rgb_primary": np.array([0, 60])})
