@@ -63,8 +63,7 @@ __all__ = [
 #: Bump when a check's meaning changes, so cached validation results are recomputed.
 STAGE_VERSION = 1
 
-#: The force-torque stream the saturation check reads (contract 1.1 stream table).
-
+#: The force-torque axes (contract 1.1 stream table), when the stream names none.
 _FT_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 
 
