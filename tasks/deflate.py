@@ -194,10 +194,17 @@ def read_blocks(ds: h5py.Dataset, rows: int) -> Iterator[np.ndarray]:
         yield ds[lo:hi] if fast is None else fast
 
 
+def _read_dtype(ds: h5py.Dataset) -> np.dtype:
+    """The dtype as h5py's read gives it, native byte order spelled "=".
+
+    ("<f4" has buffer format "<f", which pybind11 libraries such as Open3D refuse.)
+    """
+    return ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
+
+
 def _slab_buffer(ds: h5py.Dataset, rows: int) -> np.ndarray | None:
-    dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
     try:
-        return np.empty((rows, *ds.shape[1:]), dtype)
+        return np.empty((rows, *ds.shape[1:]), _read_dtype(ds))
     except ValueError:  # larger than numpy can index: h5py's read says what is wrong
         return None
 
@@ -220,9 +227,7 @@ def _inflated(
     chunk, shape = tuple(ds.chunks), tuple(ds.shape)
     if len(chunk) != len(shape) or min(chunk) <= 0:  # a corrupt layout message: h5py's error names it
         return None
-    # the dtype as h5py's read gives it: native byte order spelled "=" ("<f4" has buffer format "<f",
-    # which pybind11 libraries such as Open3D refuse)
-    dtype = ds.dtype.newbyteorder("=") if ds.dtype.isnative else ds.dtype
+    dtype = _read_dtype(ds)
     size = math.prod(chunk) * dtype.itemsize  # HDF5 filters whole chunks, edge ones padded
     offsets = _chunk_offsets(ds) if offsets is None else offsets
     if offsets is None:  # a damaged chunk index: h5py's own read raises its error
