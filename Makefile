@@ -15,6 +15,8 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@echo "installing pinned dependencies into $(VENV) (a few minutes the first time; log in $(VENV)/pip.log)"
+	@# open3d-cpu and the CUDA build `open3d` (pinned before) install the same files: an old venv drops the latter
+	@if $(PY) -m pip show -q open3d >/dev/null 2>&1; then $(PY) -m pip uninstall -y -q open3d open3d-cpu; fi
 	$(PY) -m pip install --disable-pip-version-check -e '.[dev,verify]' > $(VENV)/pip.log 2>&1 || { tail -40 $(VENV)/pip.log; exit 1; }
 	@echo "installing tfds 4.9.2 (the release Octo and OpenVLA pin) beside it, for the RLDS compatibility test"
 	rm -rf $(TFDS_OLD) && $(PY) -m pip install --disable-pip-version-check -q --no-deps --target $(TFDS_OLD) \

@@ -9,9 +9,10 @@ crash. The writer is used by the rig simulator and by the ingest cache.
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -77,22 +78,38 @@ def decode_frame(data: bytes, encoding: Encoding) -> np.ndarray:
     return iio.imread(io.BytesIO(data), extension=f".{encoding.value}")
 
 
+def _blob_blocks(path: Path, key: str, dset: h5py.Dataset) -> Iterator[np.ndarray]:
+    """An (N,) column of PNG/JPEG blobs, :data:`FRAME_BLOCK` rows at a time, once its datatype is safe to read.
+
+    Only one block of encoded frames is in memory at once: a whole column is most of a camera's
+    size again (a 60 s 256 px PNG stream: ~170 MB of blobs for ~120 MB of frames kept).
+    """
+    _check_type(path, key, dset.id.get_type())
+    for lo in range(0, dset.shape[0], FRAME_BLOCK):
+        try:
+            block = dset[lo : lo + FRAME_BLOCK]
+        except MemoryError as exc:  # a corrupt heap entry can claim terabytes
+            raise RawEpisodeError(
+                path, Check.READABLE, [f"{key}[{lo}:{lo + FRAME_BLOCK}] is too large to read; re-copy it from the rig"]
+            ) from exc
+        yield block
+
+
 def _decode_frames(
-    path: Path, key: str, blobs: np.ndarray, encoding: Encoding, rows: np.ndarray | None
+    path: Path, key: str, blocks: Iterable[np.ndarray], n: int, encoding: Encoding, rows: np.ndarray | None
 ) -> tuple[np.ndarray, FrameSummary]:
-    """Decode (N,) PNG/JPEG byte blobs: the ``rows`` frames (all when None) and the summary of every frame.
+    """Decode N PNG/JPEG byte blobs, given in blocks: the ``rows`` frames (all when None) and every frame's summary.
 
     The kept frames form a (K, H, W[, C]) uint8 stack, each decoded into its place (an alpha
     channel dropped). Every frame is decoded and checked, its summary made as it is.
     """
-    n = len(blobs)
     keep = np.arange(n) if rows is None else rows
     slot = np.full(n, -1, np.int64)  # (N,) place in the stack of each kept frame, -1: not kept
     slot[keep] = np.arange(keep.shape[0])
     frames: np.ndarray | None = None
     block: np.ndarray | None = None  # the last FRAME_BLOCK frames decoded, summarised together
     parts: list[FrameSummary] = []
-    for i, blob in enumerate(blobs):
+    for i, blob in enumerate(itertools.chain.from_iterable(blocks)):
         try:
             img = decode_frame(np.asarray(blob, dtype=np.uint8).tobytes(), encoding)
         except Exception as exc:  # noqa: BLE001 - any decoder failure is the same defect to the user
@@ -346,7 +363,7 @@ def _read_stream(path: Path, header: _Header, rows: np.ndarray | None) -> Stream
             raise IndexError(f"{key}: rows to keep must lie in [0, {n}), got {rows[0]}..{rows[-1]}")
     summary = None
     if header.encoding != Encoding.RAW:
-        data, summary = _decode_frames(path, key, _read(path, key, dset), header.encoding, rows)
+        data, summary = _decode_frames(path, key, _blob_blocks(path, key, dset), n, header.encoding, rows)
     elif frames:
         data, summary = _read_frames(path, key, dset, rows)
     else:

@@ -77,6 +77,29 @@ def test_the_reader_keeps_the_rows_named_and_summarises_every_frame(tmp_path: Pa
         np.testing.assert_array_equal(s.data, full.observations[name].data)
 
 
+@pytest.mark.parametrize("keep", [None, {"rgb_primary": np.array([3, 70])}])
+def test_encoded_frames_are_read_a_block_of_blobs_at_a_time(tmp_path: Path, monkeypatch, keep):
+    ep = _with_encoding(make_episode(seconds=3.0), "png", "rgb")  # 90 frames: three reader blocks
+    path = tmp_path / "s" / "ep-0001.h5"
+    write_raw_episode(path, ep)
+    blobs: list[int] = []  # the blobs of each read of the PNG column
+    getitem = h5py.Dataset.__getitem__
+
+    def counted(self, args, new_dtype=None):
+        out = getitem(self, args, new_dtype)
+        if self.name == "/observations/rgb_primary/data":
+            blobs.append(len(out))
+        return out
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    got = read_raw_episode(path, keep=None if keep is None else (lambda timeline: keep))
+    assert blobs == [FRAME_BLOCK, FRAME_BLOCK, 90 - 2 * FRAME_BLOCK]  # never the whole column
+    rgb = got.observations["rgb_primary"]
+    want = ep.observations["rgb_primary"].data if keep is None else ep.observations["rgb_primary"].data[[3, 70]]
+    np.testing.assert_array_equal(rgb.data, want)  # PNG: lossless
+    np.testing.assert_array_equal(rgb.summary.mean, ep.observations["rgb_primary"].data.reshape(90, -1).mean(axis=1))
+
+
 def test_float_depth_frames_count_their_nan_for_validation_also_when_not_kept(tmp_path: Path):
     ep = make_episode()
     depth = ep.observations["depth_primary"]
