@@ -173,7 +173,7 @@ class ExportSteps(Dataset):
     def __init__(self, episodes: Sequence[Episode], t: Target, plan: Plan) -> None:
         self.episodes, self.t, self.plan = list(episodes), t, plan
         self.index = [(e, s) for e, ep in enumerate(self.episodes) for s in range(ep.steps)]
-        self._handles: dict[int, h5py.File] = {}
+        self._handles: dict[int, h5py.File] = {}  # the episode being read: at most one file open
         self._cache: tuple[int, dict[Any, Any]] = (-1, {})  # one episode's vector arrays and datasets
         self._pid = os.getpid()
 
@@ -184,6 +184,9 @@ class ExportSteps(Dataset):
         if self._pid != os.getpid():  # a forked worker: never use the parent's handles
             self._handles, self._cache, self._pid = {}, (-1, {}), os.getpid()
         if e not in self._handles:
+            # steps are read in order: the episode before is done. Its file is closed (an open file keeps
+            # its metadata and chunk caches: 100 left open held ~80 MB more than 10)
+            self.close()
             self._handles[e] = h5py.File(self.episodes[e].path, "r")
         return self._handles[e]
 
@@ -200,7 +203,7 @@ class ExportSteps(Dataset):
         """Close this process's handles."""
         for h in self._handles.values():
             h.close()
-        self._handles = {}
+        self._handles, self._cache = {}, (-1, {})  # the cached datasets were the closed file's
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_handles": {}, "_cache": (-1, {})}  # a spawned worker opens its own

@@ -344,6 +344,36 @@ def test_dataloader_workers_open_their_own_files(export, targets):
     assert [(r["episodes"], r["steps"]) for r in res["targets"]] == [(4, STEPS)] * 4
 
 
+def _open_files() -> int:
+    return h5py.h5f.get_obj_count(h5py.h5f.OBJ_ALL, h5py.h5f.OBJ_FILE)
+
+
+def test_torch_dataset_keeps_only_the_episode_being_read_open(export, targets):
+    """Memory stays flat with the episode count: each earlier file is closed once the next one is read."""
+    from tasks.verify import plan_target
+    from tasks.verify_torch import ExportSteps, export_files, hdf5_schema, scan_episodes
+
+    t = targets[NAMES.index("diffusion_policy")]
+    files = [p for _, p in export_files(export)]
+    plan = plan_target(t, hdf5_schema(files[0]))
+    episodes, problems = scan_episodes(files, t, plan)
+    assert not problems and len(episodes) == len(EPISODES)
+    data, before = ExportSteps(episodes, t, plan), _open_files()
+    first = [data[i] for i in range(len(data))]
+    assert [it["_episode"] for it in first] == [e for e, (_, T, _) in EPISODES.items() for _ in range(T)]
+    assert len(data._handles) == 1 and _open_files() == before + 1  # the last episode's; the other three closed
+    again = data[0]  # back to the first episode: reopened, the same values
+    assert _open_files() == before + 1
+    assert again.keys() == first[0].keys()
+    for key, value in first[0].items():
+        if hasattr(value, "numpy"):
+            np.testing.assert_array_equal(again[key].numpy(), value.numpy())
+        else:
+            assert again[key] == value
+    data.close()
+    assert _open_files() == before
+
+
 def test_nan_and_bad_values_in_hdf5_fail_naming_the_key(export, targets, tmp_path):
     bad = tmp_path / "export"
     shutil.copytree(export / "hdf5", bad / "hdf5")

@@ -7,7 +7,7 @@ times the record in memory at its peak (a 60 s episode at 256 px makes a 129 MB 
 per-step Python loop over every feature (~40 ms an episode).
 
 Here each feature of the episode is serialized on its own, from whole-episode arrays: the small
-ones (vectors, flags, text: a few KB) by TFDS's own ``_item_to_tf_feature``, the frame lists as
+ones (vectors, flags, text: a few KB) by TFDS's own ``ExampleSerializer``, the frame lists as
 protobuf's wire format around the bytes already in memory (the PNGs the HDF5 writer encoded, the
 depth chunks it deflated). The record then goes to its file in those pieces, its CRC computed as
 they are written. The bytes are ``EpisodeSerializer``'s (``SerializeToString(deterministic=True)``:
@@ -137,7 +137,10 @@ class RecordWriter:
 
         self.spec, self.png_level, self.zlib_level = spec, int(png_level), zlib_level
         self._info = py_utils.flatten_nest_dict(features_dict(spec).get_serialized_info())
-        self._to_feature = example_serializer._item_to_tf_feature  # TFDS's own, per feature
+        self._framed = {f"steps/observation/{name}" for name in (*spec.camera_names, *spec.depth_names)}
+        # TFDS's serializer of every feature but the frame lists: its Example's entries are EpisodeSerializer's
+        small = {k: v for k, v in self._info.items() if k not in self._framed}
+        self._small = example_serializer.ExampleSerializer(small)
 
     def pieces(
         self,
@@ -175,14 +178,15 @@ class RecordWriter:
             items = step_items(ep, spec, images)
         if items.keys() != self._info.keys():
             raise ValueError(f"the record's features {sorted(items)} are not the spec's {sorted(self._info)}")
-        framed = {f"steps/observation/{name}" for name in images}
+        framed = self._framed
+        small = self._small.get_tf_example({k: v for k, v in items.items() if k not in framed}).features.feature
         entries: list[bytes] = []
         size = 0
         for key in sorted(items, key=map_order):
             if key in framed:  # the frames' bytes as they are
                 fsize, fpieces = _bytes_feature(items[key])
             else:
-                one = self._to_feature(items[key], self._info[key]).SerializeToString()
+                one = small[key].SerializeToString(deterministic=True)
                 fsize, fpieces = len(one), [one]
             name = key.encode()
             body = len(_len_field(1, len(name))) + len(name) + len(_len_field(2, fsize)) + fsize
