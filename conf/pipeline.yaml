@@ -74,7 +74,7 @@ export:
   act_pad_to: null                     # ACT layout: pad to this many steps (null: the longest episode)
   targets: [rt2, octo, openvla, diffusion_policy]   # conf/targets/*.yaml checked by the verify stage
   verify_max_episodes: 100
-  verify_side_by_side: false          # true: both loaders at once (~15% faster on 2 cores; peak ~0.35 GB higher)
+  verify_side_by_side: false          # true: both loaders at once (~13% faster on 2 cores; peak ~0.14 GB higher)
   verify_frame_stride: 4               # frames decoded on every 4th step and the last; vectors on every step
 
 runner:

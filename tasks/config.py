@@ -168,8 +168,8 @@ class ExportConfig(_Strict):
     verify_max_episodes: int = Field(100, ge=1, description="episodes each dataloader check reads per export")
     verify_side_by_side: bool = Field(
         False,
-        description="run the tf.data and torch checks at once, each on its share of the cores (~15% faster on 2 "
-        "cores; the peak ~0.35 GB higher, both loaders' memory together)",
+        description="run the tf.data and torch checks at once, each on its share of the cores (~13% faster on 2 "
+        "cores; the peak ~0.14 GB higher, both loaders' memory together)",
     )
     verify_frame_stride: int = Field(
         4, ge=1, description="verify decodes the frames of every k-th step and the last (1: every step)"

@@ -470,7 +470,7 @@ def _staggered(
 
     The memory-lean way (``export.verify_side_by_side: false``, the default): tensorflow's ~5 s
     start-up (import, dataset opened, pipeline traced) fills the core the torch loader leaves idle,
-    and the two never read at once (both reading peak together ~0.35 GB higher). Each computes on
+    and the two never read at once (both reading peak together ~0.14 GB higher). Each computes on
     its share of the cores, as side by side (:func:`limit_threads`: faster so, even alone).
     ``fn`` and ``initializer``: the loader call and the thread limit (tests substitute them).
     """
@@ -514,10 +514,10 @@ def verify_export(
             (recorded under ``"not_verified"``).
         max_episodes: episodes read per target and loader, over the splits in train, val, test order.
         workers: 2 runs the two loaders side by side, each in a process of its own computing on its
-            share of the cores (:func:`_side_by_side`; peak memory together ~1.3 GB: ~0.9 GB for
-            tensorflow's, ~0.4 GB for torch's); 1 runs them one after the other, each in a process
+            share of the cores (:func:`_side_by_side`; peak memory together ~1.1 GB: ~0.8 GB for
+            tensorflow's, ~0.3 GB for torch's); 1 runs them one after the other, each in a process
             of its own, the RLDS one started (tensorflow imported, the dataset opened) while the
-            HDF5 one reads (:func:`_staggered`; ~0.4 GB less at the peak, ~15% slower on 2 cores);
+            HDF5 one reads (:func:`_staggered`; ~0.14 GB less at the peak, a little slower on 2 cores);
             0 runs both in this process.
         frame_stride: frames are decoded on every ``frame_stride``-th step and the last (1: every step);
             every step's vectors, mask and language are checked either way.
