@@ -173,40 +173,39 @@ class ExportSteps(Dataset):
     def __init__(self, episodes: Sequence[Episode], t: Target, plan: Plan) -> None:
         self.episodes, self.t, self.plan = list(episodes), t, plan
         self.index = [(e, s) for e, ep in enumerate(self.episodes) for s in range(ep.steps)]
-        self._handles: dict[int, h5py.File] = {}  # the episode being read: at most one file open
-        self._cache: tuple[int, dict[Any, Any]] = (-1, {})  # one episode's vector arrays and datasets
+        # the episode being read: its index, its file (the only one open) and its vector arrays and datasets
+        self._current: tuple[int, h5py.File, dict[Any, Any]] | None = None
         self._pid = os.getpid()
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def _file(self, e: int) -> h5py.File:
-        if self._pid != os.getpid():  # a forked worker: never use the parent's handles
-            self._handles, self._cache, self._pid = {}, (-1, {}), os.getpid()
-        if e not in self._handles:
-            # steps are read in order: the episode before is done. Its file is closed (an open file keeps
-            # its metadata and chunk caches: 100 left open held ~80 MB more than 10)
+    def _open(self, e: int) -> tuple[h5py.File, dict[Any, Any]]:
+        """Episode ``e``'s open file and cache; the one open before is closed.
+
+        Steps are read in order, so the episode before is done: an open file keeps its metadata and
+        chunk caches (100 left open held ~80 MB more than 10).
+        """
+        if self._pid != os.getpid():  # a forked worker: never use the parent's handle
+            self._current, self._pid = None, os.getpid()
+        if self._current is None or self._current[0] != e:
             self.close()
-            self._handles[e] = h5py.File(self.episodes[e].path, "r")
-        return self._handles[e]
+            self._current = (e, h5py.File(self.episodes[e].path, "r"), {})
+        return self._current[1], self._current[2]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        return step_inputs(self.t, self.plan, self.episodes[e], self._file(e), s, {}, self._episode_cache(e))
-
-    def _episode_cache(self, e: int) -> dict[Any, Any]:
-        if self._cache[0] != e:
-            self._cache = (e, {})
-        return self._cache[1]
+        f, cache = self._open(e)
+        return step_inputs(self.t, self.plan, self.episodes[e], f, s, {}, cache)
 
     def close(self) -> None:
-        """Close this process's handles."""
-        for h in self._handles.values():
-            h.close()
-        self._handles, self._cache = {}, (-1, {})  # the cached datasets were the closed file's
+        """Close this process's open file (its cached datasets go with it)."""
+        if self._current is not None:
+            self._current[1].close()
+        self._current = None
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_handles": {}, "_cache": (-1, {})}  # a spawned worker opens its own
+        return {**self.__dict__, "_current": None}  # a spawned worker opens its own
 
 
 class SharedSteps(ExportSteps):
@@ -221,7 +220,7 @@ class SharedSteps(ExportSteps):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, s = self.index[i]
-        f, read, cache = self._file(e), {}, self._episode_cache(e)
+        (f, cache), read = self._open(e), {}
         return {t.name: step_inputs(t, plan, eps[e], f, s, read, cache) for t, plan, eps in self.members}
 
 

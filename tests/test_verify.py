@@ -361,7 +361,7 @@ def test_torch_dataset_keeps_only_the_episode_being_read_open(export, targets):
     data, before = ExportSteps(episodes, t, plan), _open_files()
     first = [data[i] for i in range(len(data))]
     assert [it["_episode"] for it in first] == [e for e, (_, T, _) in EPISODES.items() for _ in range(T)]
-    assert len(data._handles) == 1 and _open_files() == before + 1  # the last episode's; the other three closed
+    assert _open_files() == before + 1  # the last episode's; the other three closed
     again = data[0]  # back to the first episode: reopened, the same values
     assert _open_files() == before + 1
     assert again.keys() == first[0].keys()
