@@ -4,7 +4,9 @@
 episodes cold, each a subset of one simulated set and in its own process (bench_build's
 ``_build``: every worker and the Prefect server sampled), and prints each build's wall time, the
 build process's peak resident memory (the flow holds one small record per episode) and the peak of
-all its processes, with their ratios to the first size's. The raw frames are small (``--image-size``,
+all its processes, with their ratios to the first size's; then a no-change rebuild of each (every
+stage from cache: what a nightly rebuild of an unchanged dataset costs), its wall time and what each
+episode adds to it beyond the first size's. The raw frames are small (``--image-size``,
 default 32 px) to keep the simulation short; both exports still carry the export sizes of
 ``conf/modalities.yaml``, so the export pass does its full work per episode. Never asserts.
 
@@ -40,19 +42,28 @@ def main() -> None:
         runs = []
         for n in sizes:
             out = work / f"out-{n}"
-            r = bench_build._build(bench_build._subset(raw, work / f"raw-{n}", n), calib, out, DEFAULT_PIPELINE)
-            runs.append((n, r))
+            subset = bench_build._subset(raw, work / f"raw-{n}", n)
+            r = bench_build._build(subset, calib, out, DEFAULT_PIPELINE)
+            again = bench_build._build(subset, calib, out, DEFAULT_PIPELINE)  # in a new process, as a nightly run is
+            runs.append((n, r, again))
             shutil.rmtree(out, ignore_errors=True)  # the next build's disk
-        (n0, base) = runs[0]
+        (n0, base, base_again) = runs[0]
         counts = ", ".join(str(n) for n in sizes)
         print(f"cold builds of {counts} episodes ({args.image_size} px raw, export sizes from conf)")
-        for n, r in runs:
+        for n, r, _ in runs:
             per_ep = (r["self_mb"] - base["self_mb"]) / (n - n0) * 1024 if n > n0 else 0.0
             print(
                 f"  {n:5d} episodes  {r['wall']:7.1f} s  build process {r['self_mb']:6.0f} MB "
                 f"({r['self_mb'] / base['self_mb']:4.2f}x; {per_ep:5.1f} KB an episode more)  "
                 f"all processes {r['total_mb']:6.0f} MB ({r['total_mb'] / base['total_mb']:4.2f}x; "
                 f"at the peak: {r['at_peak']})"
+            )
+        print("no-change rebuilds (every stage from cache; the Prefect server's start not counted)")
+        for n, _, again in runs:
+            per_ep = (again["wall"] - base_again["wall"]) / (n - n0) * 1000 if n > n0 else 0.0
+            print(
+                f"  {n:5d} episodes  {again['wall']:7.2f} s  ({again['wall'] / base_again['wall']:4.2f}x; "
+                f"{per_ep:5.2f} ms an episode more)  build process {again['self_mb']:6.0f} MB"
             )
     finally:
         shutil.rmtree(work, ignore_errors=True)

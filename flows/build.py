@@ -44,8 +44,11 @@ def build_dataset(
     version: str | None = None,
     progress_bars: bool = False,
     lock_wait_s: float = 0.0,
-) -> Record:
+) -> quote[Record]:
     """Build the dataset from raw: every parameter of the build is a flow parameter.
+
+    Returns the report, quoted (``.unquote()`` it; :func:`run_build` does): Prefect would otherwise
+    walk all of it, one entry per episode, looking for futures when the flow run ends.
 
     One build at a time per output root (``lock_wait_s``: how long a second one waits for the
     first before refusing); what a killed build left half-done is cleared first. Roots not given
@@ -88,7 +91,7 @@ def build_dataset(
     published = Path(out_root) / "export" / report["dataset"] / report["version"]
     publish_outcomes(report, card_summary(published))
     log.info("%s %s: %s", report["dataset"], report["version"], report.get("summary"))
-    return report
+    return quote(report)
 
 
 def run_build(
@@ -108,4 +111,4 @@ def run_build(
     """
     with local_api():
         roots = (str(raw_root), str(calib_root), str(out_root), str(config_path))
-        return build_dataset(*roots, dataset, version, progress_bars, lock_wait_s)
+        return build_dataset(*roots, dataset, version, progress_bars, lock_wait_s).unquote()

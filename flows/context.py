@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import re
 from dataclasses import dataclass
@@ -11,7 +13,7 @@ from typing import Any
 from flows.cache import StageCache
 from tasks.atomic import canonical_json
 from tasks.calibration import CalibrationIndex, index_calibrations
-from tasks.config import ConfigError, PipelineConfig, load_pipeline_config, load_yaml
+from tasks.config import ConfigError, PipelineConfig, load_pipeline_config, parse_yaml, read_config_bytes
 from tasks.modality_spec import ModalitySpec, load_modality_spec
 from tasks.paths import CONF_ROOT
 
@@ -78,7 +80,14 @@ class BuildContext:
                 f"metadata robot '{robot}' has no {rel[0]} under {', '.join(map(str, self.conf_dirs))}; "
                 "add the robot description"
             )
-        return load_yaml(found), hashlib.sha256(found.read_bytes()).hexdigest()
+        data = read_config_bytes(found)
+        # every episode's kinematics stage asks, a cached one too: parsed once per process and content
+        return copy.deepcopy(_parsed(data, str(found))), hashlib.sha256(data).hexdigest()
+
+
+@functools.lru_cache(maxsize=16)
+def _parsed(data: bytes, path: str) -> Any:
+    return parse_yaml(data.decode("utf-8"), Path(path))
 
 
 def conf_file(dirs: tuple[Path, ...], *candidates: Path) -> Path | None:

@@ -39,6 +39,17 @@ def canonical_json(obj: Any) -> str:
 
 
 def write_json_atomic(final: Path, obj: Any, *, indent: int | None = 2) -> None:
-    """Write JSON (sorted keys) under a temporary name, then rename."""
-    text = json.dumps(obj, sort_keys=True, indent=indent, ensure_ascii=False) + "\n"
-    write_bytes_atomic(final, text.encode("utf-8"))
+    """Write JSON (sorted keys, then a newline) under a temporary name, then rename.
+
+    An indented document (the report, the manifest: one entry per episode) is streamed to the file
+    chunk by chunk, so its text is never in memory: ``json.dumps`` with an indent collects every
+    chunk in a list first, then the string and its bytes, 5-7x the file's size at the peak (the
+    report of a 10,000-episode build is ~120 MB). A compact one (``indent=None``: the per-episode
+    files, the build's key ledger) is one string from json's C encoder, which cannot indent and is faster.
+    """
+    with atomic_path(final) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        if indent is None:
+            fh.write(json.dumps(obj, sort_keys=True, ensure_ascii=False))
+        else:
+            json.dump(obj, fh, sort_keys=True, indent=indent, ensure_ascii=False)
+        fh.write("\n")

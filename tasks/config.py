@@ -273,10 +273,19 @@ def format_validation_errors(path: Path, err: ValidationError) -> str:
 
 def load_yaml(path: Path) -> Any:
     """Parse a YAML file, turning every failure into a ConfigError that names the file and line."""
+    return parse_yaml(read_config_bytes(path).decode("utf-8"), path)
+
+
+def read_config_bytes(path: Path) -> bytes:
+    """A config file's bytes; a file that cannot be read is a ConfigError naming it."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
+
+
+def parse_yaml(text: str, path: Path) -> Any:
+    """Parse YAML text read from ``path``; a failure is a ConfigError that names the file and line."""
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -75,3 +75,38 @@ def test_auto_batches_shrink_so_no_worker_waits_at_the_end():
     assert [len(b) for b in batches] == [4, 3, 3, 2, 1, 1, 1, 1] and sum(batches, []) == items
     with pytest.raises(ValueError, match="add up to 15, not the 16 items"):
         batches_of(items, [4, 3, 3, 2, 1, 1, 1])
+
+
+def test_robot_conf_is_parsed_once_per_content(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """Every episode's kinematics stage (a cached one too) asks for robot.yaml: parsed once, again when it changes."""
+    import hashlib
+    import shutil
+
+    import yaml
+
+    from flows import context
+
+    conf = tmp_path / "conf"
+    (conf / "robots" / "panda").mkdir(parents=True)
+    shutil.copy(DEFAULT_PIPELINE, conf / "pipeline.yaml")
+    robot_yaml = conf / "robots" / "panda" / "robot.yaml"
+    shutil.copy(CONF_ROOT / "robots" / "panda" / "robot.yaml", robot_yaml)
+    for d in ("raw", "calib"):
+        (tmp_path / d).mkdir()
+    ctx = context.load_context(tmp_path / "raw", tmp_path / "calib", tmp_path / "out", conf / "pipeline.yaml")
+    parses = []
+    real = yaml.safe_load
+    monkeypatch.setattr(yaml, "safe_load", lambda text: parses.append(text) or real(text))
+
+    first = [ctx.robot_conf("panda") for _ in range(3)]
+    assert len(parses) == 1
+    assert first[0][0]["gripper"]["max_width"] == 0.08
+    assert {sha for _, sha in first} == {hashlib.sha256(robot_yaml.read_bytes()).hexdigest()}
+    first[0][0]["gripper"]["max_width"] = 1.0  # a caller's change never reaches the next caller
+    assert ctx.robot_conf("panda")[0]["gripper"]["max_width"] == 0.08
+
+    robot_yaml.write_text(robot_yaml.read_text().replace("max_width: 0.08", "max_width: 0.085"))
+    conf_after, sha_after = ctx.robot_conf("panda")
+    assert len(parses) == 2
+    assert conf_after["gripper"]["max_width"] == 0.085
+    assert sha_after == hashlib.sha256(robot_yaml.read_bytes()).hexdigest() != first[0][1]
