@@ -49,9 +49,15 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--catalogue", type=Path, default=CONF_ROOT / "language" / "tasks.yaml")
     v = sub.add_parser("verify", help="load an export through tf.data and a PyTorch DataLoader for each target")
     v.add_argument("export", type=Path, help="export version folder (export/<dataset>/<version>)")
+    v.add_argument(
+        "--config",
+        type=Path,
+        help="check as the build with this pipeline.yaml does: its export.targets (targets/ beside it first), "
+        "verify_max_episodes, verify_frame_stride and verify_side_by_side; the flags below override them",
+    )
     v.add_argument("--targets", nargs="*", default=None, help="target names (default: every conf/targets/*.yaml)")
-    v.add_argument("--max-episodes", type=int, default=100, help="episodes each loader reads per target")
-    v.add_argument("--frame-stride", type=int, default=1, help="decode the frames of every k-th step (default: all)")
+    v.add_argument("--max-episodes", type=int, help="episodes each loader reads per target (default: 100)")
+    v.add_argument("--frame-stride", type=int, help="decode the frames of every k-th step (default: 1, all)")
     c = sub.add_parser("calib", help="calibration revisions: what a fix changes before it is built")
     csub = c.add_subparsers(dest="action", required=True)
     cd = csub.add_parser("diff", help="episodes of the last build a new calibration changes; stages that re-run")
@@ -199,21 +205,35 @@ def _calib(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace) -> int:
     import json
 
-    from tasks.config import ConfigError
+    from flows.context import conf_dirs_of, target_conf
+    from tasks.config import ConfigError, load_pipeline_config
     from tasks.paths import CONF_ROOT
-    from tasks.targets import load_targets
+    from tasks.targets import load_target, load_targets
     from tasks.verify import verify_export
 
     export = args.export
     if not (export / "hdf5").is_dir():
         return _fail(f"{export} has no hdf5/: pass an export version folder (export/<dataset>/<version>)")
+    settings = {"max_episodes": 100, "frame_stride": 1, "workers": 2}  # a thorough check
     try:
-        targets = load_targets(CONF_ROOT / "targets", args.targets)
+        if args.config is None:
+            targets = load_targets(CONF_ROOT / "targets", args.targets)
+        else:  # the build's verify stage
+            cfg = load_pipeline_config(args.config)
+            dirs = conf_dirs_of(args.config)
+            names = cfg.export.targets if args.targets is None else args.targets
+            targets = [load_target(target_conf(dirs, name)) for name in names]
+            settings = {
+                "max_episodes": cfg.export.verify_max_episodes,
+                "frame_stride": cfg.export.verify_frame_stride,
+                "workers": cfg.verify_workers(),
+            }
     except ConfigError as exc:
         return _fail(str(exc))
+    given = {"max_episodes": args.max_episodes, "frame_stride": args.frame_stride}
+    settings |= {k: v for k, v in given.items() if v is not None}
     rlds = [p.parent for p in sorted((export / "rlds").glob("*/*/dataset_info.json"))]
-    result = verify_export(export, targets, rlds_dir=rlds[0] if rlds else None, max_episodes=args.max_episodes,
-                           frame_stride=args.frame_stride)  # fmt: skip
+    result = verify_export(export, targets, rlds_dir=rlds[0] if rlds else None, **settings)
     for r in result["targets"]:
         status = "ok  " if r["passed"] else "FAIL"
         print(f"{status} {r['target']:18s} {r['loader']:5s} {r['episodes']:4d} episodes {r['steps']:6d} steps")

@@ -57,14 +57,7 @@ class BuildContext:
 
     def target_conf(self, name: str) -> Path:
         """``targets/<name>.yaml`` from the config's folder, else the project's conf/."""
-        rel = Path("targets") / f"{name}.yaml"
-        found = conf_file(self.conf_dirs, rel)
-        if found is None:
-            raise ConfigError(
-                f"export.targets names '{name}' but there is no {rel} under {', '.join(map(str, self.conf_dirs))}; "
-                "add it or remove the name"
-            )
-        return found
+        return target_conf(self.conf_dirs, name)
 
     def robot_conf(self, robot: str) -> tuple[dict[str, Any], str]:
         """``<robots_dir>/<robot>/robot.yaml`` (or ``<robots_dir>/<robot>.yaml``) and its sha256."""
@@ -90,6 +83,23 @@ def _parsed(data: bytes, path: str) -> Any:
     return parse_yaml(data.decode("utf-8"), Path(path))
 
 
+def conf_dirs_of(config_path: Path) -> tuple[Path, ...]:
+    """Where a config's files are looked up: the config file's folder, then the project's conf/."""
+    return tuple(dict.fromkeys((config_path.parent.resolve(), CONF_ROOT)))
+
+
+def target_conf(conf_dirs: tuple[Path, ...], name: str) -> Path:
+    """``targets/<name>.yaml`` from the first of ``conf_dirs`` that has it."""
+    rel = Path("targets") / f"{name}.yaml"
+    found = conf_file(conf_dirs, rel)
+    if found is None:
+        raise ConfigError(
+            f"export.targets names '{name}' but there is no {rel} under {', '.join(map(str, conf_dirs))}; "
+            "add it or remove the name"
+        )
+    return found
+
+
 def conf_file(dirs: tuple[Path, ...], *candidates: Path) -> Path | None:
     """The first candidate that exists, looking in each conf folder in turn."""
     for base in dirs:
@@ -112,7 +122,7 @@ def _check_out_root(out_root: Path) -> None:
 def load_context(raw_root: Path, calib_root: Path, out_root: Path, config_path: Path) -> BuildContext:
     """Load config, spec and calibrations and check the roots; raise BuildError/ConfigError first."""
     cfg = load_pipeline_config(config_path)
-    conf_dirs = tuple(dict.fromkeys((config_path.parent.resolve(), CONF_ROOT)))
+    conf_dirs = conf_dirs_of(config_path)
     spec_path = conf_file(conf_dirs, Path(cfg.modalities))
     if spec_path is None:
         raise ConfigError(f"{config_path}: key 'modalities': {cfg.modalities} not found beside it nor in {CONF_ROOT}")

@@ -454,7 +454,7 @@ def verify(
             rlds_dir=rlds_dir if rlds_dir.is_dir() else None,
             max_episodes=ctx.cfg.export.verify_max_episodes,
             frame_stride=ctx.cfg.export.verify_frame_stride,
-            workers=(2 if ctx.cfg.export.verify_side_by_side else 1) if ctx.cfg.runner.isolate else 0,
+            workers=ctx.cfg.verify_workers(),
             known=known,
         )
         read = result.pop("episodes")

@@ -250,6 +250,16 @@ class PipelineConfig(_Strict):
     export: ExportConfig = ExportConfig()
     runner: RunnerConfig = RunnerConfig()
 
+    def verify_workers(self) -> int:
+        """``workers`` of :func:`tasks.verify.verify_export` for this config.
+
+        2: the loaders side by side (``export.verify_side_by_side``); 1: one after the other, each in
+        its own process; 0: both in the calling process (``runner.isolate`` false).
+        """
+        if not self.runner.isolate:
+            return 0
+        return 2 if self.export.verify_side_by_side else 1
+
     def slice(self, *dotted: str) -> dict[str, Any]:
         """The sub-dicts a stage reads, by dotted name; cache keys hash exactly this."""
         full = self.model_dump(mode="json")

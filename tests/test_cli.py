@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from flows.cli import main
+from tasks.paths import CONF_ROOT
 
 
 def test_bad_config_exits_2_with_key(tmp_path: Path, capsys):
@@ -109,3 +110,89 @@ def test_templates_shares_counts_every_episode(tmp_path: Path, capsys):
     for tid in ("pick_place/0", "pick_place/1", "pick_place/2", "pick_place/3"):
         row = next(r for r in out if r.strip().startswith(tid))
         assert int(row.split()[1]) == counts[tid]
+
+
+def _recording_verify(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
+    """``tasks.verify.verify_export`` replaced by a recorder: what the CLI asks the loaders to do."""
+    import tasks.verify
+
+    calls: list[dict] = []
+
+    def record(export_dir, targets, **kw):
+        calls.append({"export": export_dir, "targets": [t.name for t in targets], **kw})
+        return {"passed": True, "targets": [], "not_verified": []}
+
+    monkeypatch.setattr(tasks.verify, "verify_export", record)
+    return calls
+
+
+def _pipeline_beside_a_target(tmp_path: Path, export: dict) -> Path:
+    """A pipeline.yaml with its own targets/mine.yaml (Octo's view renamed) beside it."""
+    import yaml
+
+    conf = tmp_path / "conf"
+    (conf / "targets").mkdir(parents=True)
+    octo = (CONF_ROOT / "targets" / "octo.yaml").read_text()
+    (conf / "targets" / "mine.yaml").write_text(octo.replace("name: octo", "name: mine"))
+    (conf / "pipeline.yaml").write_text(yaml.safe_dump({"export": export}))
+    return conf / "pipeline.yaml"
+
+
+def test_verify_defaults_to_a_thorough_check(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    calls = _recording_verify(monkeypatch)
+    (tmp_path / "hdf5").mkdir()
+    assert main(["verify", str(tmp_path)]) == 0
+    assert calls == [
+        {
+            "export": tmp_path,
+            "targets": ["diffusion_policy", "octo", "openvla", "rt2"],  # every conf/targets/*.yaml
+            "rlds_dir": None,
+            "max_episodes": 100,
+            "frame_stride": 1,
+            "workers": 2,
+        }
+    ]
+
+
+def test_verify_with_config_checks_as_its_build_does_and_flags_override(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+):
+    calls = _recording_verify(monkeypatch)
+    export = tmp_path / "export"
+    (export / "hdf5").mkdir(parents=True)
+    rlds = export / "rlds" / "demo" / "0.1.0"
+    rlds.mkdir(parents=True)
+    (rlds / "dataset_info.json").write_text("{}")
+    config = _pipeline_beside_a_target(
+        tmp_path,
+        {"targets": ["mine", "rt2"], "verify_max_episodes": 7, "verify_frame_stride": 3, "verify_side_by_side": False},
+    )
+    assert main(["verify", str(export), "--config", str(config)]) == 0
+    assert main(["verify", str(export), "--config", str(config), "--max-episodes", "5", "--frame-stride", "2"]) == 0
+    assert main(["verify", str(export), "--config", str(config), "--targets", "octo"]) == 0
+    common = {"export": export, "rlds_dir": rlds}
+    assert calls == [
+        {**common, "targets": ["mine", "rt2"], "max_episodes": 7, "frame_stride": 3, "workers": 1},
+        {**common, "targets": ["mine", "rt2"], "max_episodes": 5, "frame_stride": 2, "workers": 1},
+        {**common, "targets": ["octo"], "max_episodes": 7, "frame_stride": 3, "workers": 1},
+    ]
+    side = _pipeline_beside_a_target(tmp_path / "side", {"verify_side_by_side": True})
+    in_process = tmp_path / "side" / "conf" / "in-process.yaml"
+    in_process.write_text("runner:\n  isolate: false\n")
+    assert main(["verify", str(export), "--config", str(side)]) == 0
+    assert main(["verify", str(export), "--config", str(in_process)]) == 0
+    shipped = ["rt2", "octo", "openvla", "diffusion_policy"]  # export.targets' default, in its order
+    assert [(c["targets"], c["max_episodes"], c["frame_stride"], c["workers"]) for c in calls[3:]] == [
+        (shipped, 100, 4, 2),
+        (shipped, 100, 4, 0),
+    ]
+    capsys.readouterr()
+
+    bad = _pipeline_beside_a_target(tmp_path / "bad", {"targets": ["nope"]})
+    assert main(["verify", str(export), "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "databuild: error: export.targets names 'nope' but there is no targets/nope.yaml under "
+        f"{bad.parent.resolve()}, {CONF_ROOT}; add it or remove the name"
+    )
+    assert len(calls) == 5
