@@ -80,7 +80,7 @@ class BuildContext:
 
 @functools.lru_cache(maxsize=16)
 def _parsed(data: bytes, path: str) -> Any:
-    return parse_yaml(data.decode("utf-8"), Path(path))
+    return parse_yaml(data, Path(path))
 
 
 def conf_dirs_of(config_path: Path) -> tuple[Path, ...]:

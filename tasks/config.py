@@ -283,7 +283,7 @@ def format_validation_errors(path: Path, err: ValidationError) -> str:
 
 def load_yaml(path: Path) -> Any:
     """Parse a YAML file, turning every failure into a ConfigError that names the file and line."""
-    return parse_yaml(read_config_bytes(path).decode("utf-8"), path)
+    return parse_yaml(read_config_bytes(path), path)
 
 
 def read_config_bytes(path: Path) -> bytes:
@@ -294,10 +294,10 @@ def read_config_bytes(path: Path) -> bytes:
         raise ConfigError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
 
 
-def parse_yaml(text: str, path: Path) -> Any:
-    """Parse YAML text read from ``path``; a failure is a ConfigError that names the file and line."""
+def parse_yaml(data: bytes, path: Path) -> Any:
+    """Parse the UTF-8 YAML read from ``path``; a failure is a ConfigError that names the file and line."""
     try:
-        return yaml.safe_load(text)
+        return yaml.safe_load(data.decode("utf-8"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
