@@ -222,7 +222,8 @@ def _verify(args: argparse.Namespace) -> int:
             cfg = load_pipeline_config(args.config)
             dirs = conf_dirs_of(args.config)
             names = cfg.export.targets if args.targets is None else args.targets
-            targets = [load_target(target_conf(dirs, name)) for name in names]
+            named_by = "export.targets" if args.targets is None else "--targets"
+            targets = [load_target(target_conf(dirs, name, named_by)) for name in names]
             settings = {
                 "max_episodes": cfg.export.verify_max_episodes,
                 "frame_stride": cfg.export.verify_frame_stride,

@@ -88,13 +88,16 @@ def conf_dirs_of(config_path: Path) -> tuple[Path, ...]:
     return tuple(dict.fromkeys((config_path.parent.resolve(), CONF_ROOT)))
 
 
-def target_conf(conf_dirs: tuple[Path, ...], name: str) -> Path:
-    """``targets/<name>.yaml`` from the first of ``conf_dirs`` that has it."""
+def target_conf(conf_dirs: tuple[Path, ...], name: str, named_by: str = "export.targets") -> Path:
+    """``targets/<name>.yaml`` from the first of ``conf_dirs`` that has it.
+
+    ``named_by``: where the name came from, for the error (the config key, or a command-line flag).
+    """
     rel = Path("targets") / f"{name}.yaml"
     found = conf_file(conf_dirs, rel)
     if found is None:
         raise ConfigError(
-            f"export.targets names '{name}' but there is no {rel} under {', '.join(map(str, conf_dirs))}; "
+            f"{named_by} names '{name}' but there is no {rel} under {', '.join(map(str, conf_dirs))}; "
             "add it or remove the name"
         )
     return found

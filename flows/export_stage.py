@@ -419,7 +419,7 @@ def verify(
     the target files (an unchanged export is not re-read), and per episode and loader
     (``verify_episode``): an episode verified before with the same content and targets is not
     decoded again, its findings are merged into the result (a calibration fix re-reads only the
-    episodes it changed). The RLDS dataset is still opened and every verified record parsed.
+    episodes it changed). The RLDS dataset is still opened and every record's episode id read.
     """
     from tasks.targets import load_target
 

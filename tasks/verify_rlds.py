@@ -104,20 +104,20 @@ def _frame_sizes(active: Sequence[tuple[Target, Plan, Tally]]) -> list[tuple[str
 
 def episode_pipeline(
     builder: tfds.core.DatasetBuilder,
-    split: str,
+    split: str | tfds.core.ReadInstruction,
     sizes: Sequence[tuple[str, int, int]],
     *,
     take: int,
     frame_stride: int = FRAME_STRIDE,
-    skip: Sequence[str] = (),
 ) -> tf.data.Dataset:
     """The split's first ``take`` episodes, one element per episode, as the targets' loaders read them.
+
+    ``split``: a split's name, or slices of splits (:func:`fresh_reads`).
 
     Each element holds the episode's steps batched: every vector, the modality mask and the
     instruction for all T steps, ``framed`` (T,) bool (every ``frame_stride``-th step and the last, as
     :func:`tasks.verify.frame_steps`), and for each (camera, height, width) in ``sizes`` the framed
     steps' PNGs decoded and resized, ``(F, height, width, 3)`` uint8 (the only frames decoded).
-    Episodes whose ``episode_metadata/episode_id`` is in ``skip`` are left out before any decoding.
     """
     # one shard open at a time: TFDS's default interleave keeps 16 shard readers (and their buffered
     # episodes) in flight, ~270 MB more at 8+ shards; verification reads in order anyway
@@ -125,11 +125,6 @@ def episode_pipeline(
     episodes = builder.as_dataset(
         split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read
     ).take(take)
-    if skip:
-        skipped_ids = tf.constant(list(skip), tf.string)
-        episodes = episodes.filter(
-            lambda ep: tf.logical_not(tf.reduce_any(tf.equal(ep["episode_metadata"]["episode_id"], skipped_ids)))
-        )
     stride = tf.constant(max(frame_stride, 1), tf.int32)
 
     def one(episode: dict[str, Any]) -> dict[str, Any]:
@@ -144,7 +139,7 @@ def episode_pipeline(
         if "language_instruction" in steps:
             out["language_instruction"] = steps["language_instruction"]
         meta = episode.get("episode_metadata", {})
-        out["episode_id"] = meta["episode_id"] if "episode_id" in meta else tf.constant(split)
+        out["episode_id"] = meta["episode_id"] if "episode_id" in meta else tf.constant(str(split))
         for cam in dict.fromkeys(c for c, _, _ in sizes):
             H, W, _ = builder.info.features["steps"].feature["observation"][cam].shape
             wanted = [(h, w) for c, h, w in sizes if c == cam]
@@ -183,15 +178,81 @@ def without_autotune(ds: tf.data.Dataset) -> tf.data.Dataset:
 def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> list[str]:
     """The ``episode_metadata/episode_id`` of the split's first ``take`` episodes, in read order.
 
-    Every record is parsed (what a loader's first step does) but no frame is decoded.
+    A text id is parsed alone from each serialized record (:func:`_id_records`: no step, frame or
+    other feature decoded, ~5 ms a 60-step episode at 256 px); another kind (Bridge's is an
+    integer) through TFDS's decoding of each record, frames left encoded.
     """
     meta = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features else {}
     if "episode_id" not in meta:
         return []
+    if isinstance(meta["episode_id"], tfds.features.Text):
+        return [text(e) for e in _id_records(builder, split).take(take).as_numpy_iterator()]
     read = tfds.ReadConfig(interleave_cycle_length=1)
     ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read)
     ids = ds.take(take).map(lambda ep: ep["episode_metadata"]["episode_id"])
     return [text(e) for e in without_autotune(ids).as_numpy_iterator()]
+
+
+def _id_records(builder: tfds.core.DatasetBuilder, split: str) -> tf.data.Dataset:
+    """Each record's ``episode_metadata/episode_id`` (a text feature), in the order ``as_dataset`` reads them.
+
+    The split's shard files in its file instructions' order, each instruction's skip and take as
+    TFDS applies them (``shuffle_files=False``, one shard at a time).
+    """
+    key = "episode_metadata/episode_id"  # TFDS's flat key of the nested feature
+    spec = {key: tf.io.FixedLenFeature([], tf.string)}
+    ds = tf.data.Dataset.from_tensor_slices(tf.constant([], tf.string))  # a split of no records
+    for i, fi in enumerate(builder.info.splits[split].file_instructions):
+        records = tf.data.TFRecordDataset(fi.filename).skip(fi.skip)
+        records = records.take(fi.take) if fi.take >= 0 else records
+        ds = records if i == 0 else ds.concatenate(records)
+    return without_autotune(ds.map(lambda r: tf.io.parse_single_example(r, spec)[key]))
+
+
+def fresh_reads(orders: Mapping[str, Sequence[str]], known: Mapping[str, Any]) -> tfds.core.ReadInstruction | None:
+    """One read instruction for the episodes of ``orders`` (split -> ids in read order) not in ``known``.
+
+    Each run of consecutive unknown records is one slice (``train[3:5]``); the slices are read in
+    the order given, so the records come in the order a whole pass meets them. None: all are known.
+    """
+    slices = []
+    for split, order in orders.items():
+        i = 0
+        while i < len(order):
+            if order[i] in known:
+                i += 1
+                continue
+            j = i
+            while j < len(order) and order[j] not in known:
+                j += 1
+            slices.append(tfds.core.ReadInstruction(split, from_=i, to=j, unit="abs"))
+            i = j
+    if not slices:
+        return None
+    out = slices[0]
+    for more in slices[1:]:
+        out = out + more
+    return out
+
+
+def read_orders(builder: tfds.core.DatasetBuilder, splits: Sequence[str], take: int) -> dict[str, list[str]] | None:
+    """Split -> the episode ids of its records in read order, over ``splits`` up to ``take`` in all.
+
+    None when the records cannot name their episodes: no ``episode_metadata/episode_id``, or ids
+    that repeat (Bridge's is the episode's index in its source file) and so name no one episode.
+    """
+    meta = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features else {}
+    if "episode_id" not in meta:
+        return None
+    orders: dict[str, list[str]] = {}
+    left = take
+    for split in splits:
+        if left <= 0:
+            break
+        orders[split] = episode_ids(builder, split, take=left)
+        left -= len(orders[split])
+    ids = [e for order in orders.values() for e in order]
+    return orders if len(set(ids)) == len(ids) else None
 
 
 def target_batch(t: Target, plan: Plan, ep: dict[str, Any], has_language: bool) -> dict[str, Any]:
@@ -308,8 +369,10 @@ def verify_rlds(
     """Read the RLDS dataset as each target's loader would and check every step it yields.
 
     With ``known`` (episode id -> target name -> :meth:`Tally.state`, from an earlier verification
-    of the same episode record), those episodes are parsed but not decoded or checked again: their
-    findings are merged in read order, so the result is the one a full pass would give. The
+    of the same episode record), those episodes are not decoded or checked again, and their records
+    not parsed but for their ids (:func:`read_orders`): one pipeline reads the other episodes' records
+    (:func:`fresh_reads`), and the known findings are merged where their episodes stand in the read
+    order, so the result is the one a full pass would give. The
     findings of the episodes read now are returned per episode (``episodes``), for the caller to keep.
 
     Args:
@@ -321,7 +384,8 @@ def verify_rlds(
         known: findings of episodes verified before (see above); an episode is known only when
             every active target has a state for it.
         ready: called once everything is set up (the dataset opened, the first split's pipeline
-            made), before any record is read: a caller that staggers the loaders blocks in it.
+            made; with ``known``, every record's id read and the others' pipeline made), before any
+            episode is decoded: a caller that staggers the loaders blocks in it.
 
     Returns:
         ``{"loader": "rlds", "passed", "dataset_dir", "splits", "targets": [per-target result],
@@ -374,36 +438,48 @@ def verify_rlds(
                 tally.absorb(eid, one.state())
 
         lead = active[0][2]  # every active tally sees the same episodes
-        made = {}
-        if splits and not reuse:  # traced before ``ready``: only reading is left after it
-            made[splits[0]] = episode_pipeline(builder, splits[0], sizes, take=max_episodes, frame_stride=frame_stride)
-        if ready is not None:
-            ready()
-        for split in splits:
-            left = max_episodes - len(lead.episodes)
-            if left <= 0:
-                break
-            before = len(lead.episodes)
-            order = episode_ids(builder, split, take=left) if reuse else []
-            if len(set(order)) < len(order) or any(e in seen for e in order):
-                order = []  # ids that repeat name no episode: nothing known is matched, every episode is read
-            skip = [e for e in order if e in reuse]
-            if split in made:
-                pipeline = made.pop(split)
-            else:
-                pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride, skip=skip)
-            fresh = pipeline.as_numpy_iterator()
-
-            if not order:  # nothing known: every episode, as it comes
-                for ep in fresh:
+        orders = read_orders(builder, splits, max_episodes) if reuse else None
+        if orders is not None:  # only the records of episodes not known are read, in one pipeline
+            wanted = fresh_reads(orders, reuse)
+            pipeline = None
+            if wanted is not None:  # traced before ``ready``, as the ids were read: only reading is left after it
+                pipeline = episode_pipeline(builder, wanted, sizes, take=max_episodes, frame_stride=frame_stride)
+            if ready is not None:
+                ready()
+            fresh = iter(()) if pipeline is None else pipeline.as_numpy_iterator()
+            for split, order in orders.items():
+                before = len(lead.episodes)
+                for eid in order:  # known episodes merged where they stand in the read order
+                    if eid in reuse:
+                        for t, _, tally in active:
+                            tally.absorb(eid, reuse[eid][t.name])
+                        continue
+                    ep = next(fresh)
+                    if text(ep["episode_id"]) != eid:  # the slices did not read what the ids said: TFDS's order
+                        raise RuntimeError(
+                            f"{dataset_dir}: {split} read episode {text(ep['episode_id'])!r} where its records "
+                            f"hold {eid!r}; verify it without known findings"
+                        )
                     check(ep)
-            for eid in order:  # known episodes merged where they stand in the read order
-                if eid in reuse:
-                    for t, _, tally in active:
-                        tally.absorb(eid, reuse[eid][t.name])
+                per_split[split] = len(lead.episodes) - before
+        else:  # every episode, as it comes
+            made = None
+            if splits:  # traced before ``ready``: only reading is left after it
+                made = episode_pipeline(builder, splits[0], sizes, take=max_episodes, frame_stride=frame_stride)
+            if ready is not None:
+                ready()
+            for split in splits:
+                left = max_episodes - len(lead.episodes)
+                if left <= 0:
+                    break
+                before = len(lead.episodes)
+                if split == splits[0] and made is not None:
+                    pipeline, made = made, None
                 else:
-                    check(next(fresh))
-            per_split[split] = len(lead.episodes) - before
+                    pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride)
+                for ep in pipeline.as_numpy_iterator():
+                    check(ep)
+                per_split[split] = len(lead.episodes) - before
     for t, _, tally in active:
         by_name[t.name] = tally.result(splits=per_split)
     results = [by_name[t.name] for t in targets]

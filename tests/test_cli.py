@@ -195,4 +195,10 @@ def test_verify_with_config_checks_as_its_build_does_and_flags_override(
         "databuild: error: export.targets names 'nope' but there is no targets/nope.yaml under "
         f"{bad.parent.resolve()}, {CONF_ROOT}; add it or remove the name"
     )
+    assert main(["verify", str(export), "--config", str(config), "--targets", "octo", "typo"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "databuild: error: --targets names 'typo' but there is no targets/typo.yaml under "
+        f"{config.parent.resolve()}, {CONF_ROOT}; add it or remove the name"
+    )
     assert len(calls) == 5

@@ -553,6 +553,64 @@ def test_episodes_verified_before_are_not_read_and_merge_to_the_full_result(expo
     assert "ep_d" in run(known=partial)["episodes"]
 
 
+def test_rlds_with_known_episodes_reads_only_the_others_records_and_sets_up_before_ready(
+    rlds_dir, results, targets, monkeypatch
+):
+    """With known findings, the RLDS loader reads every record's id and makes one pipeline of the other
+    episodes' records before ``ready`` (while a staggered HDF5 loader still reads); after it, only
+    those records are decoded, in the read order a whole pass meets them, and the result is the whole
+    pass's."""
+    import tensorflow_datasets as tfds
+
+    import tasks.verify_rlds as impl
+
+    states = results["episodes"]["rlds"]
+    builder = tfds.builder_from_directory(str(rlds_dir))
+    orders = impl.read_orders(builder, ["train", "val"], 100)
+    assert orders is not None and sorted(e for o in orders.values() for e in o) == sorted(EPISODES)
+    assert orders == {s: impl.episode_ids(builder, s, take=9) for s in ("train", "val")}
+    whole = [text_id for s in ("train", "val") for text_id in _tfds_ids(builder, s)]
+    assert [e for o in orders.values() for e in o] == whole  # the ids' scan meets the records as TFDS reads them
+    known_ids = [orders["train"][1], orders["val"][0]]
+    wanted = impl.fresh_reads(orders, {e: None for e in known_ids})
+    fresh = [e for e in whole if e not in known_ids]
+    got = [impl.text(ep["episode_metadata"]["episode_id"].numpy()) for ep in builder.as_dataset(split=wanted)]
+    assert got == fresh
+    assert impl.fresh_reads(orders, dict.fromkeys(EPISODES)) is None
+
+    events: list[tuple[str, bool]] = []
+    made: list[Any] = []
+    gate = [False]
+    ids, pipeline = impl.episode_ids, impl.episode_pipeline
+
+    def ids_(*a: Any, **kw: Any) -> list[str]:
+        events.append(("ids", gate[0]))
+        return ids(*a, **kw)
+
+    def pipeline_(*a: Any, **kw: Any) -> Any:
+        events.append(("pipeline", gate[0]))
+        made.append(pipeline(*a, **kw))
+        return made[-1]
+
+    monkeypatch.setattr(impl, "episode_ids", ids_)
+    monkeypatch.setattr(impl, "episode_pipeline", pipeline_)
+    merged = impl.verify_rlds(
+        rlds_dir, targets, known={e: states[e] for e in known_ids}, ready=lambda: gate.__setitem__(0, True)
+    )
+    assert merged["targets"] == [r for r in results["targets"] if r["loader"] == "rlds"]
+    assert sorted(merged["episodes"]) == sorted(fresh)
+    assert events == [("ids", False), ("ids", False), ("pipeline", False)]  # nothing set up after ready
+    (one,) = made
+    assert [impl.text(ep["episode_id"]) for ep in one.as_numpy_iterator()] == fresh  # only those records
+
+
+def _tfds_ids(builder: Any, split: str) -> list[str]:
+    from tasks.rlds.spec import text
+
+    episodes = builder.as_dataset(split=split, shuffle_files=False)
+    return [text(ep["episode_metadata"]["episode_id"].numpy()) for ep in episodes]
+
+
 def test_batch_resize_equals_frame_by_frame_and_tf_enlargement_takes_the_plain_kernel():
     """torch: one batched uint8 resize gives each frame's own resize; tf: an enlargement on both axes
     (the plain bilinear kernel) gives what the antialiased kernel gives, a reduction still antialiases."""
