@@ -18,6 +18,11 @@ os.environ.pop("PREFECT_API_URL", None)
 from flows.prefect_env import configure  # noqa: E402
 
 configure()
+# Prefect sets up logging on its first full import: `logging.config.dictConfig`, which closes every
+# handler there is. Done here, before any test imports tensorflow: absl's handler keeps the stream
+# that was sys.stderr then (pytest's capture file), and closing it broke every later test's capture
+# (`pytest tests/test_verify.py tests/test_cli.py` failed test_cli's first capsys test that way).
+import prefect.main  # noqa: E402, F401
 
 
 def _test_pipeline() -> Path:
