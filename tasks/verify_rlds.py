@@ -179,8 +179,8 @@ def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> 
     """The ``episode_metadata/episode_id`` of the split's first ``take`` episodes, in read order.
 
     A text id is parsed alone from each serialized record (:func:`_id_records`: no step, frame or
-    other feature decoded, ~5 ms a 60-step episode at 256 px); another kind (Bridge's is an
-    integer) through TFDS's decoding of each record, frames left encoded.
+    other feature decoded; 0.6 s for 88 records of 67 steps at 256 px, the trace included);
+    another kind (Bridge's is an integer) through TFDS's decoding of each record, frames left encoded.
     """
     meta = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features else {}
     if "episode_id" not in meta:
