@@ -9,6 +9,9 @@ kept. The checks and the result are :mod:`tasks.verify`'s; the tiny policy here 
 
 from __future__ import annotations
 
+import functools
+import itertools
+import operator
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
@@ -201,11 +204,10 @@ def _id_records(builder: tfds.core.DatasetBuilder, split: str) -> tf.data.Datase
     """
     key = "episode_metadata/episode_id"  # TFDS's flat key of the nested feature
     spec = {key: tf.io.FixedLenFeature([], tf.string)}
-    ds = tf.data.Dataset.from_tensor_slices(tf.constant([], tf.string))  # a split of no records
-    for i, fi in enumerate(builder.info.splits[split].file_instructions):
+    ds = tf.data.Dataset.from_tensor_slices(tf.constant([], tf.string))  # a split of no records: none
+    for fi in builder.info.splits[split].file_instructions:
         records = tf.data.TFRecordDataset(fi.filename).skip(fi.skip)
-        records = records.take(fi.take) if fi.take >= 0 else records
-        ds = records if i == 0 else ds.concatenate(records)
+        ds = ds.concatenate(records.take(fi.take) if fi.take >= 0 else records)
     return without_autotune(ds.map(lambda r: tf.io.parse_single_example(r, spec)[key]))
 
 
@@ -217,22 +219,13 @@ def fresh_reads(orders: Mapping[str, Sequence[str]], known: Mapping[str, Any]) -
     """
     slices = []
     for split, order in orders.items():
-        i = 0
-        while i < len(order):
-            if order[i] in known:
-                i += 1
-                continue
-            j = i
-            while j < len(order) and order[j] not in known:
-                j += 1
-            slices.append(tfds.core.ReadInstruction(split, from_=i, to=j, unit="abs"))
-            i = j
-    if not slices:
-        return None
-    out = slices[0]
-    for more in slices[1:]:
-        out = out + more
-    return out
+        start = 0
+        for unknown, run in itertools.groupby(order, key=lambda e: e not in known):
+            stop = start + len(list(run))
+            if unknown:
+                slices.append(tfds.core.ReadInstruction(split, from_=start, to=stop, unit="abs"))
+            start = stop
+    return functools.reduce(operator.add, slices) if slices else None
 
 
 def read_orders(builder: tfds.core.DatasetBuilder, splits: Sequence[str], take: int) -> dict[str, list[str]] | None:
@@ -463,9 +456,8 @@ def verify_rlds(
                     check(ep)
                 per_split[split] = len(lead.episodes) - before
         else:  # every episode, as it comes
-            made = None
             if splits:  # traced before ``ready``: only reading is left after it
-                made = episode_pipeline(builder, splits[0], sizes, take=max_episodes, frame_stride=frame_stride)
+                pipeline = episode_pipeline(builder, splits[0], sizes, take=max_episodes, frame_stride=frame_stride)
             if ready is not None:
                 ready()
             for split in splits:
@@ -473,9 +465,7 @@ def verify_rlds(
                 if left <= 0:
                     break
                 before = len(lead.episodes)
-                if split == splits[0] and made is not None:
-                    pipeline, made = made, None
-                else:
+                if split != splits[0]:
                     pipeline = episode_pipeline(builder, split, sizes, take=left, frame_stride=frame_stride)
                 for ep in pipeline.as_numpy_iterator():
                     check(ep)

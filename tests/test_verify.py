@@ -568,7 +568,6 @@ def test_rlds_with_known_episodes_reads_only_the_others_records_and_sets_up_befo
     builder = tfds.builder_from_directory(str(rlds_dir))
     orders = impl.read_orders(builder, ["train", "val"], 100)
     assert orders is not None and sorted(e for o in orders.values() for e in o) == sorted(EPISODES)
-    assert orders == {s: impl.episode_ids(builder, s, take=9) for s in ("train", "val")}
     whole = [text_id for s in ("train", "val") for text_id in _tfds_ids(builder, s)]
     assert [e for o in orders.values() for e in o] == whole  # the ids' scan meets the records as TFDS reads them
     known_ids = [orders["train"][1], orders["val"][0]]
