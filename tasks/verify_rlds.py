@@ -130,6 +130,9 @@ def episode_pipeline(
     ).take(take)
     stride = tf.constant(max(frame_stride, 1), tf.int32)
 
+    # the mapped functions hold no tensor-dependent Python control flow: autograph's source conversion
+    # of them (~0.1 s each, for every pipeline made) would change nothing
+    @tf.autograph.experimental.do_not_convert
     def one(episode: dict[str, Any]) -> dict[str, Any]:
         steps = episode["steps"].batch(2**31 - 1).get_single_element()  # (T, ...) of every step
         obs = steps["observation"]
@@ -147,6 +150,7 @@ def episode_pipeline(
             H, W, _ = builder.info.features["steps"].feature["observation"][cam].shape
             wanted = [(h, w) for c, h, w in sizes if c == cam]
 
+            @tf.autograph.experimental.do_not_convert
             def frame(png: tf.Tensor, H: int = H, W: int = W, wanted: list = wanted) -> tuple[tf.Tensor, ...]:
                 decoded = tf.ensure_shape(tf.io.decode_png(png, channels=3), (H, W, 3))  # once for every size
                 return tuple(decoded if (h, w) == (H, W) else resize_uint8(decoded, h, w) for h, w in wanted)
@@ -192,7 +196,7 @@ def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> 
         return [text(e) for e in _id_records(builder, split).take(take).as_numpy_iterator()]
     read = tfds.ReadConfig(interleave_cycle_length=1)
     ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_skip_frames(builder), read_config=read)
-    ids = ds.take(take).map(lambda ep: ep["episode_metadata"]["episode_id"])
+    ids = ds.take(take).map(tf.autograph.experimental.do_not_convert(lambda ep: ep["episode_metadata"]["episode_id"]))
     return [text(e) for e in without_autotune(ids).as_numpy_iterator()]
 
 
@@ -200,15 +204,29 @@ def _id_records(builder: tfds.core.DatasetBuilder, split: str) -> tf.data.Datase
     """Each record's ``episode_metadata/episode_id`` (a text feature), in the order ``as_dataset`` reads them.
 
     The split's shard files in its file instructions' order, each instruction's skip and take as
-    TFDS applies them (``shuffle_files=False``, one shard at a time).
+    TFDS applies them (``shuffle_files=False``, one shard at a time), read through one traced
+    function: a reader made per shard traced one each, ~13 ms apiece (1.3 s of a nightly's 100).
     """
     key = "episode_metadata/episode_id"  # TFDS's flat key of the nested feature
     spec = {key: tf.io.FixedLenFeature([], tf.string)}
-    ds = tf.data.Dataset.from_tensor_slices(tf.constant([], tf.string))  # a split of no records: none
-    for fi in builder.info.splits[split].file_instructions:
-        records = tf.data.TFRecordDataset(fi.filename).skip(fi.skip)
-        ds = ds.concatenate(records.take(fi.take) if fi.take >= 0 else records)
-    return without_autotune(ds.map(lambda r: tf.io.parse_single_example(r, spec)[key]))
+    instructions = builder.info.splits[split].file_instructions
+    shards = tf.data.Dataset.from_tensor_slices(
+        (
+            tf.constant([fi.filename for fi in instructions], tf.string, shape=(len(instructions),)),
+            tf.constant([fi.skip for fi in instructions], tf.int64, shape=(len(instructions),)),
+            tf.constant([fi.take for fi in instructions], tf.int64, shape=(len(instructions),)),  # -1: to the end
+        )
+    )
+
+    @tf.autograph.experimental.do_not_convert
+    def shard(name: tf.Tensor, skip: tf.Tensor, take: tf.Tensor) -> tf.data.Dataset:
+        return tf.data.TFRecordDataset(name).skip(skip).take(take)
+
+    @tf.autograph.experimental.do_not_convert
+    def episode_id(record: tf.Tensor) -> tf.Tensor:
+        return tf.io.parse_single_example(record, spec)[key]
+
+    return without_autotune(shards.flat_map(shard).map(episode_id))
 
 
 def fresh_reads(orders: Mapping[str, Sequence[str]], known: Mapping[str, Any]) -> tfds.core.ReadInstruction | None:

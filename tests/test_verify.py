@@ -603,6 +603,59 @@ def test_rlds_with_known_episodes_reads_only_the_others_records_and_sets_up_befo
     assert [impl.text(ep["episode_id"]) for ep in one.as_numpy_iterator()] == fresh  # only those records
 
 
+def test_id_scan_reads_every_slice_as_tfds_does_through_one_reader_and_nothing_is_autograph_converted(
+    tmp_path, targets, monkeypatch
+):
+    """The ids' scan of a split or a slice of it (records skipped and taken within a shard and across
+    shards) meets the records in TFDS's own read order, and however many shards the split has, one
+    ``TFRecordDataset`` is made, in one traced function (one per shard took ~15 ms each: 1.3 s of a
+    nightly's 100 shards). Neither the scan nor the episodes' pipeline goes through autograph's
+    source conversion (0.6 s of the loader's set-up before), and the result is unchanged."""
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+    from tensorflow.python.autograph.impl import api as autograph_api
+
+    import tasks.verify_rlds as impl
+
+    export = tmp_path / "export"
+    sizes = {"ep_p": 3, "ep_q": 2, "ep_r": 4, "ep_s": 2, "ep_t": 3, "ep_u": 2}
+    for i, (eid, T) in enumerate(sizes.items()):
+        split = "val" if eid in ("ep_t", "ep_u") else "train"
+        _write(export / "hdf5" / split / f"{eid}.h5", _episode(eid, T, True, i))
+    native = {"rgb_primary": PRIMARY, "rgb_wrist": WRIST, "depth_primary": PRIMARY}
+    spec = spec_from_export(export, native, name="ids", version="1.0.0")
+    dataset = write_rlds(export, tmp_path / "tfds", spec, num_shards=2)
+    builder = tfds.builder_from_directory(str(dataset))
+    assert [len(builder.info.splits[s].file_instructions) for s in ("train", "val")] == [2, 2]
+    made: list[Any] = []
+    reader = tf.data.TFRecordDataset
+
+    def counted(*a: Any, **kw: Any) -> Any:
+        made.append(a)
+        return reader(*a, **kw)
+
+    converted: list[Any] = []
+    convert = autograph_api._convert_actual
+
+    def spy(entity: Any, *a: Any) -> Any:
+        converted.append(entity)
+        return convert(entity, *a)
+
+    monkeypatch.setattr(autograph_api, "_convert_actual", spy)
+    monkeypatch.setattr(tf.data, "TFRecordDataset", counted)
+    for split in ("train", "train[1:]", "train[:3]", "train[1:3]", "train[2:3]", "val", "val[1:]"):
+        made.clear()
+        ids = [impl.text(e) for e in impl._id_records(builder, split).as_numpy_iterator()]
+        assert len(made) == 1, split
+        assert ids == _tfds_ids(builder, split), split
+    assert [(fi.skip, fi.take) for fi in builder.info.splits["train[1:3]"].file_instructions] == [(1, 1), (0, 1)]
+    monkeypatch.setattr(tf.data, "TFRecordDataset", reader)
+    whole = impl.verify_rlds(dataset, targets)  # every episode read, pipelines per split
+    part = impl.verify_rlds(dataset, targets, known={"ep_q": whole["episodes"]["ep_q"]})
+    assert converted == []
+    assert part["targets"] == whole["targets"] and sorted(part["episodes"]) == sorted(set(sizes) - {"ep_q"})
+
+
 def _tfds_ids(builder: Any, split: str) -> list[str]:
     from tasks.rlds.spec import text
 
