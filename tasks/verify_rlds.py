@@ -204,8 +204,8 @@ def _id_records(builder: tfds.core.DatasetBuilder, split: str) -> tf.data.Datase
     """Each record's ``episode_metadata/episode_id`` (a text feature), in the order ``as_dataset`` reads them.
 
     The split's shard files in its file instructions' order, each instruction's skip and take as
-    TFDS applies them (``shuffle_files=False``, one shard at a time), read through one traced
-    function: a reader made per shard traced one each, ~13 ms apiece (1.3 s of a nightly's 100).
+    TFDS applies them (``shuffle_files=False``, one shard at a time), all through one reader: one
+    made for each shard traced a function each, ~13 ms apiece (1.3 s over a nightly's 100 shards).
     """
     key = "episode_metadata/episode_id"  # TFDS's flat key of the nested feature
     spec = {key: tf.io.FixedLenFeature([], tf.string)}
