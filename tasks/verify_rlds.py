@@ -186,7 +186,7 @@ def episode_ids(builder: tfds.core.DatasetBuilder, split: str, *, take: int) -> 
     """The ``episode_metadata/episode_id`` of the split's first ``take`` episodes, in read order.
 
     A text id is parsed alone from each serialized record (:func:`_id_records`: no step, frame or
-    other feature decoded; 0.6 s for 88 records of 67 steps at 256 px, the trace included);
+    other feature decoded, but each record is still read whole: ~1 s for 110 records of ~6 MB);
     another kind (Bridge's is an integer) through TFDS's decoding of each record, frames left encoded.
     """
     meta = builder.info.features["episode_metadata"] if "episode_metadata" in builder.info.features else {}
