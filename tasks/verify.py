@@ -404,13 +404,15 @@ def limit_threads(loader: str, threads: int) -> None:
     seconds on one thread against 9.7-10.7 s and 15-16 on two; tensorflow's 9.6-10.0 s against
     10.5-12.5 s): the tiny policies' ops are too small to split, and an idle pool spins.
 
+    tensorflow is imported without Keras (:func:`import_tensorflow_without_keras`).
+
     Also caps glibc's malloc arenas at ``threads``: tensorflow's allocations from its many threads
     (tf.data's among them) otherwise spread over arenas that fragment and keep growing, ~150 MB
     more at the end of 100 episodes (peak 0.85 against 1.0 GB, no slower).
     """
     _cap_malloc_arenas(threads)
     if loader == "rlds":
-        import tensorflow as tf
+        tf = import_tensorflow_without_keras()
 
         tf.config.threading.set_intra_op_parallelism_threads(threads)
         tf.config.threading.set_inter_op_parallelism_threads(threads)
@@ -418,6 +420,33 @@ def limit_threads(loader: str, threads: int) -> None:
         import torch
 
         torch.set_num_threads(threads)
+
+
+#: What TensorFlow's import loads for ``tf.keras`` alone (Keras 3, and the legacy tf_keras where installed).
+KERAS_PACKAGES = ("keras", "tf_keras")
+
+
+def import_tensorflow_without_keras() -> Any:
+    """``tensorflow``, imported in a verify loader's own process without Keras: ~1.9 s of CPU less, ~1300 modules fewer.
+
+    TensorFlow's import loads Keras eagerly (``keras.src.optimizers``, for its SavedModel
+    registrations) inside a ``try: ... except ImportError``; neither TFDS nor the RLDS loader uses
+    ``tf.keras``. ``sys.modules[name] = None`` is
+    Python's own mark of a module that cannot be imported, so that import fails at once and
+    TensorFlow goes on without it (a use of ``tf.keras`` then raises its "Keras cannot be imported").
+    Called by :func:`limit_threads`, the initializer of a loader's own process; where tensorflow is
+    already imported, nothing is marked (its lazy ``tf.keras`` keeps working), nor is a Keras
+    already imported.
+    """
+    import sys
+
+    if "tensorflow" not in sys.modules:
+        for name in KERAS_PACKAGES:
+            if name not in sys.modules:
+                sys.modules[name] = None  # type: ignore[assignment]
+    import tensorflow as tf
+
+    return tf
 
 
 def _thread_share(loaders: int) -> int:

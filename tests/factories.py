@@ -176,6 +176,24 @@ def loader_threads(loader: str) -> int:
     return torch.get_num_threads()
 
 
+def loader_modules(import_first: bool) -> dict[str, Any]:
+    """In a process whose initializer was ``tasks.verify.limit_threads("rlds", ...)``: what its imports loaded.
+
+    ``import_first``: import tensorflow before calling ``tasks.verify.import_tensorflow_without_keras``
+    (its caller's own process, where nothing is to be marked).
+    """
+    import sys
+
+    if import_first:
+        import tensorflow  # noqa: F401
+
+    from tasks.verify import import_tensorflow_without_keras
+
+    tf = import_tensorflow_without_keras()
+    keras = [m for m in sys.modules if (m == "keras" or m.startswith("keras.")) and sys.modules[m] is not None]
+    return {"tensorflow": tf is sys.modules["tensorflow"], "keras_modules": len(keras)}
+
+
 def spawned_big(pid_file: str) -> bytes:
     """For ``tasks.parallel.results_as_sent``: writes its pid to ``pid_file`` and returns 4 MB (more than a
     pipe holds: its process cannot leave until the parent reads them)."""

@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 from factories import (
+    loader_modules,
     loader_threads,
     malloc_heaps,
     note_threads,
@@ -104,6 +105,16 @@ def test_limit_threads_sets_the_loaders_library_pools(loader, expected):
     """tensorflow's intra-op and inter-op pools (100 * intra + inter) and torch's intra-op threads: 1 each
     (unset, tensorflow reports 0, "one per core", and torch the cores)."""
     assert Spawned(loader_threads, loader, initializer=limit_threads, initargs=(loader, 1)).result() == expected
+
+
+def test_the_rlds_loaders_process_imports_tensorflow_without_keras():
+    """limit_threads("rlds") imports tensorflow with Keras marked absent: none of Keras' modules load (~1300
+    modules, ~1.9 CPU s), and the loader works without them (the verify tests read through it). Where
+    tensorflow was imported before, Keras is left as it was (tensorflow loaded it)."""
+    marked = Spawned(loader_modules, False, initializer=limit_threads, initargs=("rlds", 1)).result()
+    assert marked == {"tensorflow": True, "keras_modules": 0}
+    left = Spawned(loader_modules, True).result()
+    assert left["tensorflow"] and left["keras_modules"] > 100
 
 
 def test_a_loader_process_caps_mallocs_arenas_at_its_threads():
