@@ -497,8 +497,8 @@ def _staggered(
 ) -> list[dict[str, Any]]:
     """Each loader in a process of its own; the RLDS one is set up while the HDF5 one reads, and reads after it.
 
-    The memory-lean way (``export.verify_side_by_side: false``, the default): tensorflow's ~5 s
-    start-up (import, dataset opened, pipeline traced) fills the core the torch loader leaves idle,
+    The memory-lean way (``export.verify_side_by_side: false``, the default): tensorflow's ~4 s
+    start-up (import without Keras, dataset opened, pipeline traced) fills the core the torch loader leaves idle,
     and the two never read at once (both reading peak together ~0.14 GB higher). Each computes on
     its share of the cores, as side by side (:func:`limit_threads`: faster so, even alone).
     ``fn`` and ``initializer``: the loader call and the thread limit (tests substitute them).
