@@ -431,12 +431,12 @@ def import_tensorflow_without_keras() -> Any:
 
     TensorFlow's import loads Keras eagerly (``keras.src.optimizers``, for its SavedModel
     registrations) inside a ``try: ... except ImportError``; neither TFDS nor the RLDS loader uses
-    ``tf.keras``. ``sys.modules[name] = None`` is
-    Python's own mark of a module that cannot be imported, so that import fails at once and
-    TensorFlow goes on without it (a use of ``tf.keras`` then raises its "Keras cannot be imported").
-    Called by :func:`limit_threads`, the initializer of a loader's own process; where tensorflow is
-    already imported, nothing is marked (its lazy ``tf.keras`` keeps working), nor is a Keras
-    already imported.
+    ``tf.keras``. ``sys.modules[name] = None`` is Python's own mark of a module that cannot be
+    imported, so that import fails at once and TensorFlow goes on without it (a use of ``tf.keras``
+    then raises its "Keras cannot be imported"). The loader's process also holds ~100 MB less.
+    Called by :func:`limit_threads`, the initializer of a loader's own process. Where tensorflow is
+    already imported nothing is marked (its lazy ``tf.keras`` keeps working), nor is a Keras that
+    is already imported.
     """
     import sys
 
