@@ -434,16 +434,13 @@ def import_tensorflow_without_keras() -> Any:
     ``tf.keras``. ``sys.modules[name] = None`` is Python's own mark of a module that cannot be
     imported, so that import fails at once and TensorFlow goes on without it (a use of ``tf.keras``
     then raises its "Keras cannot be imported"). The loader's process also holds ~100 MB less.
-    Called by :func:`limit_threads`, the initializer of a loader's own process. Where tensorflow is
-    already imported nothing is marked (its lazy ``tf.keras`` keeps working), nor is a Keras that
-    is already imported.
+    Called by :func:`limit_threads`, the initializer of a loader's own process. A Keras already
+    imported (as it is wherever tensorflow was imported before) is left as it is.
     """
     import sys
 
-    if "tensorflow" not in sys.modules:
-        for name in KERAS_PACKAGES:
-            if name not in sys.modules:
-                sys.modules[name] = None  # type: ignore[assignment]
+    for name in KERAS_PACKAGES:
+        sys.modules.setdefault(name, None)  # type: ignore[arg-type]
     import tensorflow as tf
 
     return tf

@@ -191,7 +191,11 @@ def loader_modules(import_first: bool) -> dict[str, Any]:
 
     tf = import_tensorflow_without_keras()
     keras = [m for m in sys.modules if (m == "keras" or m.startswith("keras.")) and sys.modules[m] is not None]
-    return {"tensorflow": tf is sys.modules["tensorflow"], "keras_modules": len(keras)}
+    return {
+        "tensorflow": tf is sys.modules["tensorflow"],
+        "keras": sys.modules["keras"] is not None,
+        "keras_modules": len(keras),
+    }
 
 
 def spawned_big(pid_file: str) -> bytes:

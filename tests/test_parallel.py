@@ -108,13 +108,13 @@ def test_limit_threads_sets_the_loaders_library_pools(loader, expected):
 
 
 def test_the_rlds_loaders_process_imports_tensorflow_without_keras():
-    """limit_threads("rlds") imports tensorflow with Keras marked absent: none of Keras' modules load (~1300
-    modules, ~1.9 CPU s), and the loader works without them (the verify tests read through it). Where
-    tensorflow was imported before, Keras is left as it was (tensorflow loaded it)."""
+    """limit_threads("rlds") imports tensorflow with Keras marked absent: none of Keras' 521 modules load
+    (~1300 fewer in all, ~1.9 CPU s), and the loader works without them (the verify tests read through it).
+    Where tensorflow was imported before, the Keras it loaded is left in place, not replaced by the mark."""
     marked = Spawned(loader_modules, False, initializer=limit_threads, initargs=("rlds", 1)).result()
-    assert marked == {"tensorflow": True, "keras_modules": 0}
+    assert marked == {"tensorflow": True, "keras": False, "keras_modules": 0}
     left = Spawned(loader_modules, True).result()
-    assert left["tensorflow"] and left["keras_modules"] > 100
+    assert left["tensorflow"] and left["keras"] and left["keras_modules"] > 100
 
 
 def test_a_loader_process_caps_mallocs_arenas_at_its_threads():
