@@ -148,9 +148,15 @@ def _role(proc: Any) -> str:
 
 
 def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
-    from flows.prefect_env import configure
+    from flows.prefect_env import configure, start_server
 
     configure(prefect_home=out.parent / f"prefect-{out.name}")
+    start_server()  # as `databuild build` starts: the server, then the fan-out workers' forkserver, then the imports
+    from flows import worker_preload
+    from tasks.config import load_pipeline_config
+
+    if load_pipeline_config(config).runner.kind == "processes":
+        worker_preload.preload()
     from flows.build import run_build
     from flows.prefect_env import local_api
 

@@ -10,7 +10,7 @@ from prefect import flow, get_run_logger, task
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.utilities.annotations import quote
 
-from flows import dataset_stages, episode_stages
+from flows import dataset_stages, episode_stages, worker_preload
 from flows.context import BuildContext, load_context
 from flows.fanout import NO_CACHE_OPTS, batches_of, discover, episodes_flow, from_cache, task_runner
 from flows.prefect_env import local_api
@@ -71,10 +71,13 @@ def build_dataset(
         batches = batches_of(todo, runner.batch_sizes(len(todo)))
         log.info("%d raw episodes, %d from cache; %d to %s in %d task runs", len(records), len(done), len(todo),
                  runner.kind, len(batches))  # fmt: skip
-        if batches:
-            fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
-            ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
-            done.update((r["file"], r) for r in (ran.unquote() if isinstance(ran, quote) else ran))
+        try:
+            if batches:
+                fan_out = episodes_flow.with_options(task_runner=task_runner(runner))
+                ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
+                done.update((r["file"], r) for r in (ran.unquote() if isinstance(ran, quote) else ran))
+        finally:
+            worker_preload.stop()  # the workers' forkserver (the CLI's, or the runner's) is done with
         settled = [done[r["file"]] for r in records]
         t_fan = time.perf_counter() - t_fan
         name = dataset or ctx.cfg.export.dataset

@@ -152,6 +152,10 @@ def _build(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     configure(prefect_home=ctx.out_root / "cache" / "prefect")
     start_server()  # the server starts on the other core while the build's modules import (run_build waits for it)
+    if ctx.cfg.runner.kind == "processes":
+        from flows import worker_preload
+
+        worker_preload.preload()  # the fan-out workers' modules import meanwhile too, once
     from flows.build import run_build
     from flows.dataset_stages import VerifyError
     from flows.publish import VersionError

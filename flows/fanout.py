@@ -10,17 +10,24 @@ from __future__ import annotations
 import itertools
 import os
 import socket
+import threading
 import traceback
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from prefect import flow, get_run_logger, task, unmapped
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
-from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
+from prefect.task_runners import (
+    ProcessPoolTaskRunner,
+    TaskRunner,
+    ThreadPoolTaskRunner,
+    _initialize_process_pool_worker,
+)
 from prefect.utilities.annotations import quote
 
-from flows import episode_stages
+from flows import episode_stages, worker_preload
 from flows.cache import CacheMiss, lookup_only
 from flows.context import BuildContext, load_context
 from flows.progress import EpisodeProgress
@@ -133,6 +140,41 @@ def episodes_flow(
     return quote([r for i in range(len(batches)) for r in settled[i]])
 
 
+class PreloadedProcessPoolTaskRunner(ProcessPoolTaskRunner):
+    """Prefect's process pool, its workers forked from the forkserver of :mod:`flows.worker_preload`.
+
+    Prefect's own ``__enter__`` with the forkserver's context in place of spawn (Prefect 3.9.4's,
+    pinned: its message forwarding, its initializer), and nothing else changed: a worker still
+    gets each task run's environment and settings from Prefect.
+    """
+
+    def __enter__(self) -> Self:
+        TaskRunner.__enter__(self)  # not ProcessPoolTaskRunner's, which would make a spawning pool
+        # started by the first worker's fork, unless the CLI started it: not here, as Prefect also
+        # enters a task run's runner inside a worker, where nothing is forked
+        ctx = worker_preload.context()
+        self._subprocess_message_queue = ctx.Queue()
+        self._message_forwarding_thread = threading.Thread(
+            target=self._forward_subprocess_messages, name="ProcessPoolTaskRunnerMessageForwarder", daemon=True
+        )
+        self._message_forwarding_thread.start()
+        try:
+            self._executor = ProcessPoolExecutor(
+                max_workers=self._max_workers,
+                mp_context=ctx,
+                initializer=_initialize_process_pool_worker,
+                initargs=(self._subprocess_message_queue, self._initializer, self._initargs),
+            )
+            self._resolver_executor = ThreadPoolExecutor(max_workers=self._max_workers)
+        except Exception:
+            if self._executor is not None:
+                self._executor.shutdown(cancel_futures=True, wait=True)
+                self._executor = None
+            self._stop_message_forwarding()
+            raise
+        return self
+
+
 def task_runner(runner: RunnerConfig) -> TaskRunner:
     """The Prefect task runner ``conf/pipeline.yaml``'s ``runner`` names, for the per-episode fan-out.
 
@@ -141,7 +183,7 @@ def task_runner(runner: RunnerConfig) -> TaskRunner:
     Hand Dask batches (``episodes_per_task``): each task costs it ~0.1 s.
     """
     if runner.kind == "processes":
-        return ProcessPoolTaskRunner(max_workers=runner.max_workers)
+        return PreloadedProcessPoolTaskRunner(max_workers=runner.max_workers)
     if runner.kind == "dask":
         from prefect_dask import DaskTaskRunner
 

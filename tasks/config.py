@@ -188,8 +188,9 @@ class RunnerConfig(_Strict):
 
     kind: Literal["threads", "processes", "dask"] = Field(
         "threads",
-        description="task runner: threads (Prefect's thread pool), processes (its spawned process pool: "
-        "real parallelism, since h5py serialises threads on one lock) or dask (prefect-dask's DaskTaskRunner: "
+        description="task runner: threads (Prefect's thread pool), processes (its process pool, its "
+        "workers forked from a forkserver that imported their modules once: real parallelism, since h5py "
+        "serialises threads on one lock) or dask (prefect-dask's DaskTaskRunner: "
         "a distributed scheduler at `address`, or a LocalCluster of max_workers worker processes)",
     )
     address: str | None = Field(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import html
 import json
+import os
 import re
 import shutil
 import time
@@ -122,6 +123,20 @@ def test_outputs_on_disk(sim: Path, first: dict):
 
 def test_raw_untouched(sim: Path, first: dict):
     assert _tree_sha(sim / "raw") == first["raw_before"]
+
+
+def test_the_fan_out_forks_its_workers_from_the_preloading_forkserver_and_stops_it(first: dict):
+    """conf's runner (processes): the pool forked from the forkserver set to the workers' modules (Prefect's
+    own spawns and sets nothing), and the build stopped it when the fan-out ended (flows.worker_preload)."""
+    from multiprocessing import forkserver
+
+    from flows.worker_preload import WORKER_MODULES
+
+    server = forkserver._forkserver
+    assert server._preload_modules == list(WORKER_MODULES)
+    assert server._forkserver_pid is None
+    workers = {e["worker"]["pid"] for e in first["report"]["episodes"]}
+    assert len(workers) == 2 and os.getpid() not in workers
 
 
 def test_cache_records_are_json_and_nothing_is_pickled(first: dict):
