@@ -148,17 +148,18 @@ def _role(proc: Any) -> str:
 
 
 def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
+    t_start = time.perf_counter()
     from flows.prefect_env import configure, start_server
 
     configure(prefect_home=out.parent / f"prefect-{out.name}")
-    start_server()  # as `databuild build` starts: the server, then the fan-out workers' forkserver, then the imports
+    start_server()  # as `databuild build` starts: the server, the imports, then the fan-out workers' forkserver
     from flows import worker_preload
+    from flows.build import run_build
+    from flows.prefect_env import local_api
     from tasks.config import load_pipeline_config
 
     if load_pipeline_config(config).runner.kind == "processes":
         worker_preload.preload()
-    from flows.build import run_build
-    from flows.prefect_env import local_api
 
     t_api = time.perf_counter()
     with local_api():  # the server `databuild build` runs on (run_build's own local_api finds it), outside the clock
@@ -168,6 +169,7 @@ def child_build(raw: Path, calib: Path, out: Path, config: Path) -> None:
             rep = run_build(raw, calib, out, config)
             wall = time.perf_counter() - t0
     result = {"wall": wall, "api_s": api_s, "stages": rep["stages"], "summary": rep["summary"], "timing": rep["timing"]}
+    result["command_s"] = time.perf_counter() - t_start  # as `databuild build` takes: imports, server, build
     result |= mem.peak
     print(json.dumps(result))
 
@@ -310,7 +312,8 @@ def main() -> None:
           f"built with {config})")  # fmt: skip
     print(f"cold build           {big['wall']:8.1f} s  {args.episodes / big['wall']:6.2f} episodes/s  "
           f"{raw_mb / big['wall']:6.2f} MB/s raw  ({big['summary']})")  # fmt: skip
-    print(f"  Prefect server     {big['api_s']:8.1f} s  (its start, outside the build's time)")
+    print(f"  Prefect server     {big['api_s']:8.1f} s  (the wait for its start after the imports, outside the "
+          f"build's time; from the command's start to the build's end {big['command_s']:.1f} s)")  # fmt: skip
     print(f"  per-episode fan-out {big['timing']['episodes_s']:7.1f} s  (every per-episode stage, on the task runner)")
     for name in ("ingest", "align", "export_hdf5", "export_rlds", "verify"):
         s = stages.get(name, {}).get("seconds", 0.0)

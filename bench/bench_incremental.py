@@ -40,7 +40,8 @@ def _line(label: str, r: dict) -> str:
     read = verify.get("episodes_read", {})
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["cpu"].items(), key=lambda kv: -kv[1]) if v >= 0.05)
     return (
-        f"  {label:34s} {r['wall']:6.1f} s  (fan-out {r['timing']['episodes_s']:5.1f} s, verify "
+        f"  {label:34s} {r['wall']:6.1f} s  (from the command's start {r['command_s']:5.1f} s; fan-out "
+        f"{r['timing']['episodes_s']:5.1f} s, verify "
         f"{verify.get('seconds', 0.0):5.1f} s reading rlds {read.get('rlds', 0)} / hdf5 {read.get('hdf5', 0)}; "
         f"CPU s: {cpu})"
     )

@@ -152,14 +152,14 @@ def _build(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     configure(prefect_home=ctx.out_root / "cache" / "prefect")
     start_server()  # the server starts on the other core while the build's modules import (run_build waits for it)
-    if ctx.cfg.runner.kind == "processes":
-        from flows import worker_preload
-
-        worker_preload.preload()  # the fan-out workers' modules import meanwhile too, once
+    from flows import worker_preload
     from flows.build import run_build
     from flows.dataset_stages import VerifyError
     from flows.publish import VersionError
     from tasks.disk_space import DiskFullError
+
+    if ctx.cfg.runner.kind == "processes":  # after the imports: beside the server's start and the cache lookups
+        worker_preload.preload()
 
     t0 = time.perf_counter()
     try:

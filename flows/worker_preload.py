@@ -3,19 +3,21 @@
 Prefect's ``ProcessPoolTaskRunner`` spawns its workers: each starts a fresh interpreter and imports
 Prefect and the per-episode stages' modules (scipy.signal, Pinocchio, Open3D, OpenCV, h5py: ~2.3 s
 of one core each) before its first episode. Here they fork from multiprocessing's forkserver
-instead, which imported :data:`WORKER_MODULES` once. The CLI starts it (:func:`preload`) as it
-launches the Prefect server, so the import runs while the server starts (a core is idle then) and
-the fan-out's workers start at once; elsewhere the pool starts it when it makes its first worker,
-and the import is done once, not once per worker.
+instead, which imported :data:`WORKER_MODULES` once. ``databuild build`` starts it
+(:func:`preload`) once its own imports are done, while the Prefect server may still be starting
+and the build looks up its cache, so the import runs beside them and the fan-out's workers start
+at once (a cold build's new server takes ~15 s: all of it hidden); elsewhere the pool starts it
+when it makes its first worker, and the import is done once, not once per worker.
 
 The forkserver is stopped when the fan-out ends (:func:`stop`): its memory would otherwise stay
-through the export and verify stages. Nothing here imports Prefect (the CLI calls
-:func:`preload` before it imports the build).
+through the export and verify stages.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
 from multiprocessing import forkserver
 from typing import Any
 
@@ -45,11 +47,18 @@ def preload() -> None:
 
 
 def stop() -> None:
-    """Stop the forkserver, if it runs with the workers' modules (once its workers are gone; its memory freed).
+    """Stop the forkserver, if it runs with the workers' modules (its workers are gone by then).
 
-    ``_stop`` is the stdlib's own (its tests'): there is no public way to stop it. A forkserver of
-    other modules (someone else's) is left running.
+    Terminated rather than asked to end (``_stop``, the stdlib's own, asks and waits): a
+    forkserver that forked nothing (every episode from cache) may still be importing, and the
+    build should not wait for an import it does not need. A forkserver of other modules
+    (someone else's) is left running.
     """
     server = forkserver._forkserver  # noqa: SLF001 - the stdlib's one instance
-    if server._preload_modules == list(WORKER_MODULES):  # noqa: SLF001
-        server._stop()  # noqa: SLF001 (returns at once when it is not running)
+    if server._preload_modules != list(WORKER_MODULES) or server._forkserver_pid is None:  # noqa: SLF001
+        return
+    try:
+        os.kill(server._forkserver_pid, signal.SIGTERM)  # noqa: SLF001
+    except ProcessLookupError:
+        pass
+    server._stop()  # noqa: SLF001 (its alive pipe closed, the process reaped, its socket removed)
