@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -300,3 +305,20 @@ def spawned_autograph(tmp: str) -> float:
 
     f(tf.constant(1.0))
     return time.time()
+
+
+def run_script(source: str, tmp_path: Path, mode: str) -> dict[str, Any]:
+    """Run ``source`` as a script of its own (no PREFECT_API_URL, Prefect's home in ``tmp_path``): its last JSON line.
+
+    Outside the suite's harness: what `databuild build` meets. The script's arguments: its home, ``mode``.
+    """
+    script = tmp_path / "script.py"
+    script.write_text(source)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    run = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "home"), mode],
+        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    return json.loads(run.stdout.strip().splitlines()[-1])

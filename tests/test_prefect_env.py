@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+from factories import run_script
 
 from flows import prefect_env
 from flows.prefect_env import LocalServer
 
 pytestmark = [pytest.mark.flow]
-ROOT = Path(__file__).resolve().parents[1]
 
 # Outside the suite's harness (a process of its own, no PREFECT_API_URL): what `databuild build` meets.
 _SCRIPT = textwrap.dedent(
@@ -60,16 +57,7 @@ _SCRIPT = textwrap.dedent(
 
 
 def _run(tmp_path: Path, mode: str = "late") -> dict:
-    script = tmp_path / "fan_out.py"
-    script.write_text(_SCRIPT)
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env["PYTHONPATH"] = str(ROOT)
-    run = subprocess.run(
-        [sys.executable, str(script), str(tmp_path / "home"), mode],
-        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env,
-    )  # fmt: skip
-    assert run.returncode == 0, run.stderr[-3000:]
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return run_script(_SCRIPT, tmp_path, mode)
 
 
 def test_process_pool_workers_use_the_builds_one_server(tmp_path: Path):

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+from factories import run_script
 
 pytestmark = [pytest.mark.flow]
-ROOT = Path(__file__).resolve().parents[1]
 
 # A process of its own, started as `databuild build` starts: the server launched, then the forkserver,
 # then the build (in main(): a worker runs the main module's top again, as a spawned one does, and
-# its top imports nothing of the stages). The task is the script's own (pickled by value): a worker that has the stages'
-# modules when it runs got them from the forkserver, not from unpickling the task.
+# its top imports nothing of the stages). The task is the script's own (pickled by value): a worker
+# that has the stages' modules when it runs got them from the forkserver, not from unpickling the task.
 _SCRIPT = textwrap.dedent(
     """
     import json, os, sys
@@ -69,16 +65,7 @@ _SCRIPT = textwrap.dedent(
 
 
 def _run(tmp_path: Path, mode: str) -> dict:
-    script = tmp_path / "fan_out.py"
-    script.write_text(_SCRIPT)
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env["PYTHONPATH"] = str(ROOT)
-    run = subprocess.run(
-        [sys.executable, str(script), str(tmp_path / "home"), mode],
-        cwd=ROOT, capture_output=True, text=True, timeout=300, env=env,
-    )  # fmt: skip
-    assert run.returncode == 0, run.stderr[-3000:]
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return run_script(_SCRIPT, tmp_path, mode)
 
 
 def test_workers_fork_from_the_forkserver_with_the_stages_modules_imported_and_it_stops_after(tmp_path: Path):
