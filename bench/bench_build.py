@@ -18,7 +18,10 @@ The resized floors run before the builds and again after them, and count as the 
 machine's speed drifts by 15-25% within minutes, and both runs are printed.
 Targets (printed as ratios, never asserted): cold build <= 1.5x the encode floor; peak RSS < 2 GB and
 within 20% between 10 and 100 episodes. Each build runs in its own process, so peaks do not mix, on
-the one local Prefect server `databuild build` starts (:func:`flows.prefect_env.local_api`).
+the one local Prefect server `databuild build` starts (:func:`flows.prefect_env.local_api`), and
+starts as that command does: the server launched, the build's imports, the fan-out workers'
+forkserver (:mod:`flows.worker_preload`); the wait for the server is not counted, the time from
+the process's start is printed too.
 
 Run: .venv/bin/python bench/bench_build.py [--episodes 100] [--small 10] [--image-size 96] [--pipeline PATH]
      [--seconds S]
