@@ -77,7 +77,7 @@ def build_dataset(
                 ran = fan_out(raw_root, calib_root, out_root, config_path, batches, progress_bars)
                 done.update((r["file"], r) for r in (ran.unquote() if isinstance(ran, quote) else ran))
         finally:
-            worker_preload.stop()  # the workers' forkserver (the CLI's, or the runner's) is done with
+            worker_preload.stop()  # the workers' forkserver (the CLI's, or the pool's): no longer needed
         settled = [done[r["file"]] for r in records]
         t_fan = time.perf_counter() - t_fan
         name = dataset or ctx.cfg.export.dataset
